@@ -1,0 +1,93 @@
+"""The common imitation network and the plain-weights format policies are shipped in.
+
+Every method in the paper imitates with the same network: an MLP with two hidden layers of 256 ReLU
+units, a linear head and tanh squashing. That is exactly the deterministic path of SB3's SAC actor
+(``latent_pi`` -> ``mu`` -> tanh), so a SAC actor loads into it without loss and Fine-Tuning can start
+from the base policy. Weights are stored as safetensors: loading them never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+HIDDEN: tuple[int, ...] = (256, 256)
+"""Hidden layer sizes of the imitation network (the paper; SB3's SAC ``MlpPolicy`` default)."""
+
+
+class PolicyNetwork(nn.Module):
+    """MLP ``obs -> tanh(head(body(obs)))``; ``body`` is Linear/ReLU pairs, ``head`` the last Linear.
+
+    ``head`` is the "last linear layer" Head Fine-Tuning adapts. Outputs lie in ``[-1, 1]``, the action
+    range of all three envs.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = HIDDEN):
+        super().__init__()
+        self.obs_dim, self.act_dim, self.hidden = int(obs_dim), int(act_dim), tuple(int(h) for h in hidden)
+        layers: list[nn.Module] = []
+        last = self.obs_dim
+        for h in self.hidden:
+            layers += [nn.Linear(last, h), nn.ReLU()]
+            last = h
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(last, self.act_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.head(self.body(obs)))
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Batched deterministic actions for NumPy observations ``(N, obs_dim)`` -> ``(N, act_dim)``."""
+        p = next(self.parameters())
+        x = torch.as_tensor(np.asarray(obs), dtype=p.dtype, device=p.device)
+        return self(x).cpu().numpy().astype(np.float32)
+
+    def linear_layers(self) -> list[nn.Linear]:
+        """The Linear layers in order, the head last."""
+        return [m for m in self.body if isinstance(m, nn.Linear)] + [self.head]
+
+    def reset_glorot(self, generator: torch.Generator | None = None) -> None:
+        """Glorot-uniform weights and zero biases for every layer (the paper's Scratch initialisation)."""
+        for layer in self.linear_layers():
+            nn.init.xavier_uniform_(layer.weight, generator=generator)
+            nn.init.zeros_(layer.bias)
+
+
+def from_sb3_actor(actor: Any) -> PolicyNetwork:
+    """Copy an SB3 SAC actor's deterministic path (``latent_pi``, ``mu``) into a :class:`PolicyNetwork`."""
+    linears = [m for m in actor.latent_pi if isinstance(m, nn.Linear)]
+    net = PolicyNetwork(linears[0].in_features, actor.mu.out_features, [m.out_features for m in linears])
+    with torch.no_grad():
+        for dst, src in zip(net.linear_layers(), [*linears, actor.mu], strict=True):
+            dst.weight.copy_(src.weight)
+            dst.bias.copy_(src.bias)
+    return net.float()
+
+
+def save_weights(net: PolicyNetwork, path: str | Path, metadata: dict[str, Any] | None = None) -> None:
+    """Write ``net`` as safetensors with its shape (and ``metadata``) in the header."""
+    from safetensors.torch import save_file
+
+    meta = {"obs_dim": str(net.obs_dim), "act_dim": str(net.act_dim), "hidden": json.dumps(list(net.hidden)),
+            "format": "fsbench.PolicyNetwork/1"}
+    meta.update({k: str(v) for k, v in (metadata or {}).items()})
+    save_file({k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}, str(path), metadata=meta)
+
+
+def load_weights(path: str | Path, device: str | torch.device = "cpu") -> PolicyNetwork:
+    """Load a :class:`PolicyNetwork` from a safetensors file written by :func:`save_weights`."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = fh.metadata() or {}
+    net = PolicyNetwork(int(meta["obs_dim"]), int(meta["act_dim"]), json.loads(meta["hidden"]))
+    net.load_state_dict(load_file(str(path)))
+    return net.to(device)

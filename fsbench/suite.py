@@ -1,0 +1,160 @@
+"""Suites: declarative specs (``fsbench/suites/*.toml``) of which policies and rollouts a dataset holds.
+
+A suite names its envs and variants, the SAC configuration (SB3 keyword arguments that differ from
+SB3's defaults, total steps, checkpoint interval), the rollout configuration (trajectories per variant,
+steps per trajectory, deterministic actions) and the evaluation protocol used to record each policy's
+return and forward distance. ``tiny`` is for tests, ``mini`` is shipped, ``imujoco`` is the paper's.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from typing import Any
+
+from fsbench.errors import FsbenchError, UnknownNameError
+from fsbench.variants import ENVS, VariantSpec, all_variants, parse_variant
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """How every policy of the suite (base and targets) is trained with SB3 SAC."""
+
+    total_timesteps: int
+    """Environment steps per policy (the paper: 1e6)."""
+    checkpoint_every: int
+    """Steps between resumable checkpoints (model + replay buffer)."""
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    """SB3 ``SAC(...)`` keyword arguments that differ from SB3's defaults."""
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How the offline trajectories of each variant are generated from its target policy.
+
+    An iMuJoCo trajectory is ``steps`` consecutive env steps; when an episode ends inside it the env is
+    reset and the trajectory carries on (the official ``sampler.py`` slices files into 1000-step blocks).
+    """
+
+    trajectories: int
+    steps: int
+    deterministic: bool = True
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """How a policy's return and forward distance are measured (the official README's loop)."""
+
+    runs: int
+    steps: int = 1000
+
+
+@dataclass(frozen=True)
+class Unit:
+    """One policy of a suite: the base policy of ``env`` (``variant is None``) or a variant's target."""
+
+    env: str
+    variant: VariantSpec | None
+
+    @property
+    def key(self) -> str:
+        """``Env/base`` or ``Env/<variant-id>``; the unit's directory in the store."""
+        return f"{self.env}/base" if self.variant is None else self.variant.key
+
+    @property
+    def is_base(self) -> bool:
+        return self.variant is None
+
+    def __str__(self) -> str:
+        return self.key
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A dataset definition; see the module docstring."""
+
+    name: str
+    description: str
+    envs: tuple[str, ...]
+    variants: tuple[VariantSpec, ...]
+    seed: int
+    sac: SACConfig
+    rollouts: RolloutConfig
+    evaluation: EvalConfig
+    ship: bool = False
+    """Whether the suite's policies are committed inside the package (``fsbench/shipped/<name>``)."""
+
+    def variants_of(self, env: str) -> list[VariantSpec]:
+        return [v for v in self.variants if v.env == env]
+
+    def units(self) -> list[Unit]:
+        """Every policy the suite holds: per env the base policy, then the variants' targets."""
+        out: list[Unit] = []
+        for env in self.envs:
+            out.append(Unit(env, None))
+            out.extend(Unit(env, v) for v in self.variants_of(env))
+        return out
+
+    def unit(self, key: str) -> Unit:
+        for u in self.units():
+            if u.key == key:
+                return u
+        raise UnknownNameError(f"unit of suite {self.name}", key, [u.key for u in self.units()],
+                               f"fsbench data status --suite {self.name}")
+
+    def select(self, only: str | None) -> list[Unit]:
+        """Units matching ``--only ENV`` or ``--only ENV/VARIANT`` (``ENV/base`` for the base policy)."""
+        if not only:
+            return self.units()
+        if "/" not in only:
+            if only not in self.envs:
+                raise UnknownNameError(f"env of suite {self.name}", only, self.envs)
+            return [u for u in self.units() if u.env == only]
+        return [self.unit(only)]
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["variants"] = [v.key for v in self.variants]
+        d["envs"] = list(self.envs)
+        return d
+
+    def config_hash(self) -> str:
+        """SHA-256 of the suite's full configuration (what a rebuild depends on)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+
+def _from_toml(data: dict[str, Any]) -> Suite:
+    envs = tuple(data["envs"])
+    for env in envs:
+        if env not in ENVS:
+            raise UnknownNameError("env", env, ENVS)
+    if data["variants"] == "all":
+        variants = tuple(v for v in all_variants() if v.env in envs)
+    else:
+        variants = tuple(parse_variant(v) for v in data["variants"])
+    for v in variants:
+        if v.env not in envs:
+            raise FsbenchError(f"suite {data['name']}: variant {v.key} is not of one of its envs {envs}")
+    return Suite(
+        name=data["name"], description=data.get("description", ""), envs=envs, variants=variants,
+        seed=int(data.get("seed", 0)), sac=SACConfig(**data["sac"]), rollouts=RolloutConfig(**data["rollouts"]),
+        evaluation=EvalConfig(**data["evaluation"]), ship=bool(data.get("ship", False)),
+    )
+
+
+def suite_names() -> list[str]:
+    """The suites shipped with fsbench."""
+    return sorted(p.name[:-5] for p in resources.files("fsbench.suites").iterdir() if p.name.endswith(".toml"))
+
+
+@functools.cache
+def get_suite(name: str) -> Suite:
+    """Load a shipped suite by name (``tiny``, ``mini``, ``imujoco``)."""
+    if name not in suite_names():
+        raise UnknownNameError("suite", name, suite_names())
+    text = resources.files("fsbench.suites").joinpath(f"{name}.toml").read_text()
+    return _from_toml(tomllib.loads(text))
