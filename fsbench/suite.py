@@ -24,12 +24,18 @@ from fsbench.variants import ENVS, VariantSpec, all_variants, parse_variant
 class SACConfig:
     """How every policy of the suite (base and targets) is trained with SB3 SAC."""
 
-    total_timesteps: int
-    """Environment steps per policy (the paper: 1e6)."""
+    total_timesteps: int | dict[str, int]
+    """Environment steps per policy (the paper: 1e6), or a table of steps per env."""
     checkpoint_every: int
     """Steps between resumable checkpoints (model + replay buffer)."""
     kwargs: dict[str, Any] = field(default_factory=dict)
     """SB3 ``SAC(...)`` keyword arguments that differ from SB3's defaults."""
+
+    def steps_for(self, env: str) -> int:
+        """The training budget of a policy of ``env``."""
+        if isinstance(self.total_timesteps, dict):
+            return int(self.total_timesteps[env])
+        return int(self.total_timesteps)
 
 
 @dataclass(frozen=True)
@@ -123,8 +129,19 @@ class Suite:
         return d
 
     def config_hash(self) -> str:
-        """SHA-256 of the suite's full configuration (what a rebuild depends on)."""
+        """SHA-256 of the suite's full configuration."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
+
+    def unit_config(self, unit: Unit) -> dict[str, Any]:
+        """Everything one unit's artifacts depend on: adding a variant to a suite, or editing its
+        description, leaves the units already built valid."""
+        return {"suite": self.name, "seed": self.seed, "unit": unit.key,
+                "sac": {"total_timesteps": self.sac.steps_for(unit.env), "checkpoint_every": self.sac.checkpoint_every,
+                        "kwargs": self.sac.kwargs},
+                "rollouts": asdict(self.rollouts), "evaluation": asdict(self.evaluation)}
+
+    def unit_config_hash(self, unit: Unit) -> str:
+        return hashlib.sha256(json.dumps(self.unit_config(unit), sort_keys=True).encode()).hexdigest()
 
 
 def _from_toml(data: dict[str, Any]) -> Suite:
