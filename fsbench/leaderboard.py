@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tabulate import tabulate
+from tabulate import tabulate  # type: ignore[import-untyped]
 
 from fsbench.errors import DataError
 from fsbench.results import CellResult
@@ -129,17 +129,19 @@ def aggregate(cells: Iterable[CellResult]) -> list[dict[str, Any]]:
             pts = groups[(label, env, shots)]
             mean, std = _stats([p.value for p in pts])
             seeds, seed_means = _seed_means(pts)
-            rows.append({
-                "method": label,
-                "env": env,
-                "shots": shots,
-                "metric": metric,
-                "mean": mean,
-                "std": std,
-                "n": len(pts),
-                "seeds": seeds,
-                "seed_means": seed_means,
-            })
+            rows.append(
+                {
+                    "method": label,
+                    "env": env,
+                    "shots": shots,
+                    "metric": metric,
+                    "mean": mean,
+                    "std": std,
+                    "n": len(pts),
+                    "seeds": seeds,
+                    "seed_means": seed_means,
+                }
+            )
     return rows
 
 
@@ -170,8 +172,9 @@ def _table(rows: Sequence[dict[str, Any]]) -> str:
     methods = sorted({r["method"] for r in rows})
     entry = {(r["method"], r["shots"]): format_entry(r["mean"], r["std"], r["n"]) for r in rows}
     body = [[m, *(entry.get((m, s), "—") for s in shots)] for m in methods]
-    return tabulate(body, headers=["method", *(_shots_header(s) for s in shots)], tablefmt="github",
-                    disable_numparse=True)
+    return tabulate(
+        body, headers=["method", *(_shots_header(s) for s in shots)], tablefmt="github", disable_numparse=True
+    )
 
 
 def _section(rows: Sequence[dict[str, Any]], env: str, level: int = 2) -> str:
@@ -197,9 +200,7 @@ def _preamble(title: str, header_lines: Sequence[str], cells: Sequence[CellResul
     return parts
 
 
-def render_markdown(
-    cells: Iterable[CellResult], title: str | None = None, header_lines: Sequence[str] = ()
-) -> str:
+def render_markdown(cells: Iterable[CellResult], title: str | None = None, header_lines: Sequence[str] = ()) -> str:
     """The whole leaderboard as Markdown: a header, one section per env, then the overall section."""
     cells = list(cells)
     rows = aggregate(cells)
@@ -218,11 +219,13 @@ def render_csv(cells: Iterable[CellResult]) -> str:
     writer = csv.DictWriter(buf, fieldnames=header, lineterminator="\n")
     writer.writeheader()
     for row in aggregate(cells):
-        writer.writerow({
-            **row,
-            "seeds": ";".join(str(s) for s in row["seeds"]),
-            "seed_means": ";".join(repr(v) for v in row["seed_means"]),
-        })
+        writer.writerow(
+            {
+                **row,
+                "seeds": ";".join(str(s) for s in row["seeds"]),
+                "seed_means": ";".join(repr(v) for v in row["seed_means"]),
+            }
+        )
     return buf.getvalue()
 
 
@@ -300,6 +303,8 @@ def load_reference_scores(path: str | PathLike[str]) -> dict[str, dict[str, Any]
         data = json.loads(p.read_text())
         return dict(data["scores"])
     except FileNotFoundError as exc:
-        raise DataError("reference scores not found", p, rebuild="fsbench leaderboard --results PATH --write DIR") from exc
+        raise DataError(
+            "reference scores not found", p, rebuild="fsbench leaderboard --results PATH --write DIR"
+        ) from exc
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"not an fsbench scores file ({exc})", p) from exc

@@ -17,7 +17,7 @@ from datetime import UTC, datetime
 from os import PathLike
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Literal
+from typing import Any, Literal, Self
 
 from fsbench.errors import DataError
 
@@ -372,7 +372,7 @@ class ResultsStore:
             self._conn.close()
             self._conn = None  # type: ignore[assignment]
 
-    def __enter__(self) -> ResultsStore:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(
@@ -411,9 +411,7 @@ class ResultsStore:
     def finish_run(self, run_id: str, finished_at: str | None = None) -> None:
         """Stamp a run's end time (now by default)."""
         with self._write() as conn:
-            cur = conn.execute(
-                "UPDATE runs SET finished_at = ? WHERE run_id = ?", (finished_at or utc_now(), run_id)
-            )
+            cur = conn.execute("UPDATE runs SET finished_at = ? WHERE run_id = ?", (finished_at or utc_now(), run_id))
             if cur.rowcount == 0:
                 raise KeyError(f"no run {run_id!r} in {self.path}")
 
@@ -472,8 +470,9 @@ class ResultsStore:
         run_id: str | None = None,
     ) -> list[CellResult]:
         """Cells matching every given filter (all cells when none), in key order."""
-        where, params = self._where(method=method, suite=suite, env=env, status=status,
-                                    config_hash=config_hash, run_id=run_id)
+        where, params = self._where(
+            method=method, suite=suite, env=env, status=status, config_hash=config_hash, run_id=run_id
+        )
         order = ", ".join(KEY_FIELDS) + ", config_hash"
         rows = self._conn.execute(
             f"SELECT {', '.join(_CELL_COLUMNS)} FROM cells{where} ORDER BY {order}", params

@@ -45,13 +45,28 @@ def header_lines(runs: Sequence[RunRecord], cells: Sequence[CellResult], results
 
 
 @click.command("leaderboard")
-@click.option("--results", "results", required=True, type=click.Path(path_type=Path, dir_okay=False),
-              help="The results store (SQLite) written by `fsbench run`.")
-@click.option("--format", "fmt", type=click.Choice(["md", "csv", "json"]), default="md", show_default=True,
-              help="What to print to stdout (ignored with --write, which writes Markdown and scores.json).")
+@click.option(
+    "--results",
+    "results",
+    required=True,
+    type=click.Path(path_type=Path, dir_okay=False),
+    help="The results store (SQLite) written by `fsbench run`.",
+)
+@click.option(
+    "--format",
+    "fmt",
+    type=click.Choice(["md", "csv", "json"]),
+    default="md",
+    show_default=True,
+    help="What to print to stdout (ignored with --write, which writes Markdown and scores.json).",
+)
 @click.option("--method", "methods", multiple=True, help="Only these methods (repeatable).")
-@click.option("--write", "write_dir", type=click.Path(path_type=Path, file_okay=False),
-              help="Write <env>.md, overall.md, README.md and scores.json into this directory.")
+@click.option(
+    "--write",
+    "write_dir",
+    type=click.Path(path_type=Path, file_okay=False),
+    help="Write <env>.md, overall.md, README.md and scores.json into this directory.",
+)
 def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Path | None) -> None:
     """Aggregate the finished cells of a results store into per-env and overall leaderboards."""
     if not results.is_file():
@@ -79,4 +94,3 @@ def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Pa
     else:
         text = render_json(cells)
     click.echo(text, nl=False)
-

@@ -1,0 +1,89 @@
+"""Behavioural cloning: the one supervised training loop the paper's methods share (public API).
+
+The paper adapts every method the same way: 20 epochs over the support, Adam (lr 1e-3, weight decay
+1e-5), the lr halved at 50 % and 75 % of the epochs, MSE between predicted and target actions.
+Multi-Task pretraining is the same loop with another schedule (50 epochs, lr 1e-2 halved at epochs
+25 and 37). Third-party methods can use :func:`fit` too, so "adapted like Fine-Tuning" means the
+same code, not a copy of it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from fsbench.seeding import derive_seed
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """A behavioural-cloning schedule. Defaults are the paper's adaptation protocol."""
+
+    epochs: int = 20
+    """Passes over the data (paper: 20)."""
+    lr: float = 1e-3
+    """Initial Adam learning rate (paper: 1e-3)."""
+    weight_decay: float = 1e-5
+    """Adam weight decay (paper: 1e-5)."""
+    milestones: tuple[float, ...] = (0.5, 0.75)
+    """Fractions of ``epochs`` after which the lr is multiplied by ``gamma`` (paper: 50 % and 75 %)."""
+    gamma: float = 0.5
+    """lr multiplier at each milestone (paper: halved)."""
+    batch_size: int = 256
+    """Minibatch size. The paper gives none; 256 is SB3 SAC's batch size, so a 1-shot support (1000
+    samples) gives 4 steps per epoch and 80 in all, a 50-shot support 196 per epoch."""
+
+    def milestone_epochs(self) -> list[int]:
+        """Epoch indices (0-based, after which the lr drops): 20 epochs -> [10, 15]; 50 -> [25, 37]."""
+        return sorted({int(self.epochs * m) for m in self.milestones if 0 < int(self.epochs * m) < self.epochs})
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """Per-epoch mean training loss and the lr used in each epoch (to check the schedule)."""
+
+    losses: list[float]
+    lrs: list[float]
+    steps: int
+
+
+def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | torch.Tensor, config: BCConfig,
+        seed: int, params: Iterable[nn.Parameter] | None = None) -> FitResult:
+    """Minimise the MSE between ``net(obs)`` and ``actions`` with ``config``'s schedule.
+
+    ``params`` restricts what is trained (Head Fine-Tuning passes only the head); the rest of the
+    network is left untouched. Minibatch order comes from ``seed``, so a run is reproducible. Data and
+    network stay on the network's device.
+    """
+    device = next(net.parameters()).device
+    x = torch.as_tensor(obs, dtype=torch.float32, device=device)
+    y = torch.as_tensor(actions, dtype=torch.float32, device=device)
+    if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
+        raise ValueError(f"fit expects obs (N, d) and actions (N, a); got {tuple(x.shape)} and {tuple(y.shape)}")
+    trainable = list(params) if params is not None else [p for p in net.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(trainable, lr=config.lr, weight_decay=config.weight_decay)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
+    gen = torch.Generator(device="cpu").manual_seed(derive_seed("fit", seed))
+    losses, lrs, steps = [], [], 0
+    n = len(x)
+    net.train()
+    for _ in range(config.epochs):
+        lrs.append(opt.param_groups[0]["lr"])
+        order = torch.randperm(n, generator=gen).to(device)
+        total = 0.0
+        for start in range(0, n, config.batch_size):
+            idx = order[start:start + config.batch_size]
+            loss = nn.functional.mse_loss(net(x[idx]), y[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+            steps += 1
+        losses.append(total / max(n, 1))
+        sched.step()
+    net.eval()
+    return FitResult(losses, lrs, steps)
