@@ -31,7 +31,16 @@ from typing import Any
 
 from fsbench.errors import FsbenchError
 from fsbench.seeding import derive_seed
-from fsbench.store import MANIFEST, POLICY, POLICY_SB3, TRAJECTORIES, VARIANT_XML, Store, atomic_write, atomic_write_json
+from fsbench.store import (
+    MANIFEST,
+    POLICY,
+    POLICY_SB3,
+    TRAJECTORIES,
+    VARIANT_XML,
+    Store,
+    atomic_write,
+    atomic_write_json,
+)
 from fsbench.suite import Suite, Unit, get_suite
 
 VERSIONED_PACKAGES = ("fsbench", "mujoco", "gymnasium", "stable-baselines3", "torch", "numpy")

@@ -111,7 +111,8 @@ def _groups(points: Sequence[_Point]) -> dict[tuple[str, str, int], list[_Point]
 
 def _env_order(envs: Iterable[str]) -> list[str]:
     """Envs sorted by name, with the pooled ``overall`` last."""
-    return sorted(set(envs) - {OVERALL}) + ([OVERALL] if OVERALL in set(envs) else [])
+    names = set(envs)
+    return sorted(names - {OVERALL}) + ([OVERALL] if OVERALL in names else [])
 
 
 def aggregate(cells: Iterable[CellResult]) -> list[dict[str, Any]]:

@@ -233,8 +233,10 @@ def parse_variant(text: str) -> VariantSpec:
         env, _, vid = s.partition(sep)
         if env in ENVS and vid:
             return get_variant(env, vid)
-    keys = [v.key for v in all_variants()]
-    raise UnknownNameError("variant", text, keys + [v.gym_id for v in all_variants()], "fsbench variants list")
+    # Suggest names in the spelling that was used (153 choices either way, not both lists at once).
+    gym_form = text.strip().startswith(GYM_NAMESPACE + "/")
+    choices = [v.gym_id if gym_form else v.key for v in all_variants()]
+    raise UnknownNameError("variant", text, choices, "fsbench variants list")
 
 
 # --------------------------------------------------------------------------------------------------

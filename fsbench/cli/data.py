@@ -1,0 +1,274 @@
+"""``fsbench data``: build, inspect, verify, import and export a suite's policies and trajectories.
+
+``build`` runs :func:`fsbench.builder.build` (local process pool or Ray; finished units are reused and
+killed builds resume from their last checkpoint), ``status`` shows one row per unit, ``verify``
+re-checks every file against its manifest's sha256, ``import-imujoco`` / ``export --format imujoco``
+convert to and from the official iMuJoCo release layout (:mod:`fsbench.imujoco_format`).
+
+``--suite`` names a shipped suite (``tiny``, ``mini``, ``imujoco``) or one imported with
+``import-imujoco`` (found through the ``suite.json`` at its store root). Failures a user can act on
+raise :class:`~fsbench.errors.FsbenchError`; commands whose outcome is "something is wrong" (a unit
+failed to build, a checksum does not match) exit with status 1 via :class:`SystemExit`, which, unlike
+``ctx.exit``, also sets the process status under the non-standalone ``fsbench.cli.main``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import click
+
+from fsbench.errors import DataError, FsbenchError, UnknownNameError
+from fsbench.paths import shipped_dir
+from fsbench.store import MANIFEST, TRAJECTORIES, Store
+from fsbench.suite import Suite, Unit, get_suite, suite_names
+
+ROOT_HELP = "Store root of the suite (default: <data home>/suites/<suite>; FSBENCH_HOME sets the data home)."
+STALE_AFTER_S = 300.0
+"""A progress report older than this, from a process not alive on this machine, counts as interrupted."""
+
+
+# ------------------------------------------------------------------------------------------ helpers
+
+
+def resolve_suite(name: str, root: str | Path | None = None) -> Suite:
+    """A shipped suite by name, else a suite imported into ``root`` (or the data home) under that name."""
+    from fsbench.imujoco_format import load_imported_suite
+
+    try:
+        return get_suite(name)
+    except UnknownNameError as exc:
+        imported = load_imported_suite(name, root)
+        if imported is None:
+            raise UnknownNameError("suite", name, suite_names(),
+                                   "ls fsbench/suites (or import one with `fsbench data import-imujoco DIR`)") from exc
+        return imported
+
+
+def open_store(suite: Suite, root: str | Path | None) -> Store:
+    from fsbench.imujoco_format import open_store as _open
+
+    return _open(suite, root)
+
+
+def _fmt_float(x: Any, digits: int = 1) -> str:
+    return "-" if x is None else f"{float(x):.{digits}f}"
+
+
+def _fmt_duration(seconds: Any) -> str:
+    if seconds is None:
+        return "-"
+    s = float(seconds)
+    if s < 60:
+        return f"{s:.1f}s"
+    if s < 3600:
+        return f"{s / 60:.1f}m"
+    return f"{s / 3600:.2f}h"
+
+
+def _alive(progress: dict[str, Any]) -> bool:
+    """Whether the worker that wrote ``progress`` looks alive: its pid runs here, or it reported lately.
+
+    A Ray worker on another host has a pid meaningless here, hence the freshness fallback.
+    """
+    pid = progress.get("pid")
+    if isinstance(pid, int) and pid > 0:
+        try:
+            os.kill(pid, 0)
+            return True
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            return True
+    return time.time() - float(progress.get("time", 0.0)) < STALE_AFTER_S
+
+
+def _where(store: Store, unit: Unit, manifest: dict[str, Any]) -> str:
+    """``home``, ``shipped`` or ``home+shipped``: which read root holds the unit's files."""
+    labels = []
+    for name in [MANIFEST, *manifest.get("files", {})]:
+        path = store.file_path(unit, name)
+        if path is None:
+            continue
+        label = "home" if path.is_relative_to(store.root) else "shipped"
+        if label not in labels:
+            labels.append(label)
+    return "+".join(labels) or "-"
+
+
+def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
+    """(state, table row) of one unit for ``fsbench data status``."""
+    from fsbench.builder import checkpoint_steps, read_progress, unit_complete
+    from fsbench.imujoco_format import ImportedStore
+
+    try:
+        manifest = store.manifest(unit)
+        complete = manifest is not None and (
+            TRAJECTORIES in manifest.get("files", {}) and store.has(unit, TRAJECTORIES)
+            if isinstance(store, ImportedStore) else unit_complete(store, unit))
+    except DataError:
+        return "corrupt", [unit.key, "corrupt", "manifest.json is not valid JSON", "-", "-", "-", "-", "-"]
+    progress = read_progress(store, unit)
+    detail = ""
+    if complete:
+        state = "imported" if isinstance(store, ImportedStore) else "built"
+    elif progress is not None and progress.get("stage") != "done":
+        state = "in progress" if _alive(progress) else "interrupted"
+        stage = progress.get("stage", "?")
+        if stage == "sac":
+            detail = f"sac {progress.get('done', 0)}/{progress.get('total', '?')} steps"
+        else:
+            detail = f"{stage} (sac done)"
+        ckpt = checkpoint_steps(store, unit)
+        if ckpt:
+            detail += f", checkpoint at {ckpt}"
+    elif manifest is not None:
+        state, detail = "partial", "some artifacts missing"
+    else:
+        state = "missing"
+    m = manifest or {}
+    ev = m.get("evaluation") or {}
+    per_block = ev.get("steps_per_block")
+    scale = 1000.0 / per_block if per_block else None
+    ret = None if scale is None or ev.get("mean_return") is None else ev["mean_return"] * scale
+    dist = None if scale is None or ev.get("mean_forward_distance") is None else ev["mean_forward_distance"] * scale
+    traj_ret = (m.get("rollouts") or {}).get("mean_return")
+    wall = (m.get("training") or {}).get("wall_time_s")
+    where = _where(store, unit, m) if manifest is not None else "-"
+    return state, [unit.key, state, detail or "-", _fmt_float(ret), _fmt_float(dist, 2), _fmt_float(traj_ret),
+                   _fmt_duration(wall), where]
+
+
+# ------------------------------------------------------------------------------------------ commands
+
+
+@click.group()
+def data() -> None:
+    """Build, inspect, verify, import and export the policies and trajectories of a suite."""
+
+
+@data.command("build")
+@click.option("--suite", "suite_name", required=True, metavar="SUITE", help="Suite to build (tiny, mini, imujoco).")
+@click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: a process pool on this machine; ray: Ray tasks (pip install 'fsbench[ray]').")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Units built in parallel (local processes, or CPUs of a local Ray).")
+@click.option("--only", metavar="ENV[/VARIANT]", default=None,
+              help="Build only this env's units, or one unit (ENV/base for the base policy).")
+@click.option("--address", metavar="ADDR", default=None, help="Ray cluster to join (e.g. auto); ray backend only.")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Draw progress bars (stderr).")
+def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, address: str | None, root: Path | None,
+              progress: bool) -> None:
+    """Build every missing artifact of a suite; finished units are skipped, killed ones resume."""
+    from fsbench.builder import build
+    from fsbench.imujoco_format import ImportedSuite
+
+    suite = resolve_suite(suite_name, root)
+    if isinstance(suite, ImportedSuite):
+        raise FsbenchError(f"suite {suite.name} was imported, not built by fsbench: re-import it with "
+                           f"`fsbench data import-imujoco {suite.source or 'DIR'} --suite {suite.name}`")
+    if address and backend != "ray":
+        raise FsbenchError("--address joins a Ray cluster: add --backend ray")
+    report = build(suite, backend=backend, workers=workers, only=only, root=root, address=address, progress=progress)
+    click.echo(f"{suite.name}: {len(report.built)} built, {len(report.skipped)} skipped (already complete), "
+               f"{len(report.failed)} failed in {_fmt_duration(report.wall_time_s)}")
+    for key in report.built:
+        click.echo(f"  built    {key}")
+    for key, err in report.failed.items():
+        click.echo(f"  FAILED   {key}: {err}")
+    if report.failed:
+        click.echo("Re-run the same command to retry (finished units are kept; SAC resumes from its checkpoint).")
+        sys.exit(1)
+
+
+@data.command("status")
+@click.option("--suite", "suite_name", required=True, metavar="SUITE")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+def status_cmd(suite_name: str, root: Path | None) -> None:
+    """One row per unit: state, build progress, policy return and forward distance, where the files are.
+
+    return/1k and dist/1k are the evaluation's mean return and forward distance per block, scaled to
+    1000 steps (the official protocol's block; tiny evaluates 50-step blocks). traj return is the mean
+    return of the stored trajectories (per trajectory; unknown for imported data).
+    """
+    from tabulate import tabulate
+
+    suite = resolve_suite(suite_name, root)
+    store = open_store(suite, root)
+    rows, counts = [], {}
+    for unit in suite.units():
+        state, row = unit_row(store, unit)
+        counts[state] = counts.get(state, 0) + 1
+        rows.append(row)
+    headers = ["unit", "state", "progress", "return/1k", "dist/1k", "traj return", "train time", "files"]
+    click.echo(tabulate(rows, headers=headers, tablefmt="simple", disable_numparse=True))
+    order = ["built", "imported", "in progress", "interrupted", "partial", "corrupt", "missing"]
+    parts = [f"{counts[s]} {s}" for s in order if counts.get(s)]
+    where = f"home: {store.root}"
+    shipped = shipped_dir() / suite.name
+    if shipped.is_dir():
+        where += f"; shipped: {shipped}"
+    click.echo(f"{suite.name}: {len(rows)} units: {', '.join(parts)} ({where})")
+
+
+@data.command("verify")
+@click.option("--suite", "suite_name", required=True, metavar="SUITE")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+def verify_cmd(suite_name: str, root: Path | None) -> None:
+    """Check every file of every unit against the sha256 in its manifest; exit 1 on any problem."""
+    suite = resolve_suite(suite_name, root)
+    store = open_store(suite, root)
+    units = suite.units()
+    problems = store.verify(units)
+    for p in problems:
+        click.echo(str(p))
+    if problems:
+        bad = len({p.unit for p in problems})
+        click.echo(f"{len(problems)} problem(s) in {bad} of {len(units)} units of {suite.name}")
+        sys.exit(1)
+    click.echo(f"{len(units)} units verified, all checksums match")
+
+
+@data.command("import-imujoco")
+@click.argument("src", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--suite", "suite_name", default="imujoco-official", show_default=True, metavar="NAME",
+              help="Name of the suite the imported data form.")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+@click.option("--steps", type=click.IntRange(min=1), default=1000, show_default=True,
+              help="Steps per trajectory in the data files.")
+@click.option("--skip-bad-policies", is_flag=True,
+              help="Import a unit's trajectories even when its SB3 zip does not load (without a policy).")
+def import_cmd(src: Path, suite_name: str, root: Path | None, steps: int, skip_bad_policies: bool) -> None:
+    """Import a directory in the official iMuJoCo release layout (dataset/, xml/, policies/)."""
+    from fsbench.imujoco_format import import_imujoco
+
+    report = import_imujoco(src, suite_name, root, steps=steps, skip_bad_policies=skip_bad_policies)
+    click.echo(f"imported {len(report.units)} units ({len(report.policies)} with policies) into suite "
+               f"{report.suite.name} at {report.root}")
+    for key, why in report.skipped_policies.items():
+        click.echo(f"  policy skipped for {key}: {why}")
+
+
+@data.command("export")
+@click.option("--suite", "suite_name", required=True, metavar="SUITE")
+@click.option("--format", "fmt", type=click.Choice(["imujoco"]), default="imujoco", show_default=True,
+              help="imujoco: the official release layout (dataset/, xml/, policies/).")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+@click.argument("out", type=click.Path(file_okay=False, path_type=Path))
+def export_cmd(suite_name: str, fmt: str, root: Path | None, out: Path) -> None:
+    """Write a suite's trajectories, variant XMLs and SB3 policies in another layout under OUT."""
+    from fsbench.imujoco_format import export_imujoco
+
+    suite = resolve_suite(suite_name, root)
+    report = export_imujoco(open_store(suite, root), out)
+    if not report.units:
+        raise DataError(f"nothing to export: no unit of {suite.name} is built", None,
+                        f"fsbench data build --suite {suite.name}")
+    click.echo(f"exported {len(report.units)} units ({len(report.policies)} with policies) of {suite.name} to {out}")
+    for key, why in report.skipped.items():
+        click.echo(f"  skipped {key}: {why}")

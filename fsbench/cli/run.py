@@ -1,0 +1,112 @@
+"""``fsbench run``: evaluate methods over a suite's variants x shots x seeds and print the leaderboard."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import click
+
+from fsbench.errors import FsbenchError
+
+
+def _csv(value: str | None) -> tuple[str, ...] | None:
+    if value is None:
+        return None
+    items = tuple(v.strip() for v in value.split(",") if v.strip())
+    return items or None
+
+
+def _shots(value: str) -> tuple[int, ...]:
+    try:
+        shots = tuple(sorted({int(v) for v in value.split(",") if v.strip()}))
+    except ValueError as exc:
+        raise click.BadParameter(f"expected comma-separated integers, got {value!r}") from exc
+    if not shots:
+        raise click.BadParameter("give at least one number of shots")
+    return shots
+
+
+def _method_config(items: tuple[str, ...], methods: tuple[str, ...]) -> dict[str, dict[str, str]]:
+    """``KEY=VALUE`` applies to every method given; ``METHOD.KEY=VALUE`` to one."""
+    out: dict[str, dict[str, str]] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise click.BadParameter(f"expected KEY=VALUE or METHOD.KEY=VALUE, got {item!r}")
+        target, dot, field = key.partition(".")
+        names = (target,) if dot else methods
+        field = field if dot else key
+        for name in names:
+            if name not in methods:
+                raise click.BadParameter(f"--method-config {item!r} names method {name!r}, which is not in --method")
+            out.setdefault(name, {})[field] = value
+    return out
+
+
+@click.command()
+@click.option("--method", "methods", required=True, help="Comma-separated method names (see `fsbench methods list`).")
+@click.option("--shots", default="0,1,10,25,50", show_default=True, help="Comma-separated numbers of support trajectories.")
+@click.option("--suite", default="mini", show_default=True, help="Dataset suite (tiny, mini, imujoco).")
+@click.option("--envs", default=None, help="Comma-separated envs (default: all envs of the suite).")
+@click.option("--variants", default=None, help="Comma-separated variant ids or Env/id keys (default: all).")
+@click.option("--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1.")
+@click.option("--episodes", default=0, show_default=True, type=click.IntRange(min=0),
+              help="1000-step reward blocks per cell for the adapted and the target policy (0: no reward).")
+@click.option("--workers", default=None, type=click.IntRange(min=1), help="Parallel workers (default: CPU count).")
+@click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (ray backend; default: start a local Ray).")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--results", "results_path", default=None, type=click.Path(path_type=Path),
+              help="SQLite results store (default: results/<suite>.sqlite).")
+@click.option("--method-config", "method_config", multiple=True, metavar="[METHOD.]KEY=VALUE",
+              help="Override a hyperparameter of the methods (repeatable).")
+@click.option("--force", is_flag=True, help="Redo cells that are already in the results store.")
+@click.option("--root", default=None, help="Data root of the suite (default: the data home / shipped data).")
+def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | None, seeds: int, episodes: int,
+        workers: int | None, backend: str, address: str | None, device: str, results_path: Path | None,
+        method_config: tuple[str, ...], force: bool, root: str | None) -> None:
+    """Adapt and score METHODS on every (variant, shots, seed) cell of a suite; print the leaderboard.
+
+    Rerunning the same command completes only the missing cells. The leaderboard is written next to
+    the results store (``<results>.md``); ``fsbench leaderboard --results PATH`` renders it again.
+    """
+    import os
+
+    from fsbench.leaderboard import render_markdown
+    from fsbench.results import ResultsStore
+    from fsbench.runner import RunConfig
+    from fsbench.runner import run as run_grid
+
+    names = _csv(methods) or ()
+    if device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise FsbenchError("--device cuda was given but torch sees no CUDA device")
+    config = RunConfig(
+        methods=names, suite=suite, shots=_shots(shots), seeds=seeds, envs=_csv(envs), variants=_csv(variants),
+        episodes=episodes, workers=workers or max(1, os.cpu_count() or 1), backend=backend, address=address,
+        device=device, results=results_path or Path("results") / f"{suite}.sqlite", force=force,
+        method_config=_method_config(method_config, names), store_root=root,
+        command="fsbench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["run"] else "",
+    )
+    summary = run_grid(config)
+    with ResultsStore(config.results) as store:
+        cells = store.cells(suite=suite)
+    cells = [c for c in cells if c.key.method in names]
+    table = render_markdown(cells, title=f"fsbench {suite}: query loss (MSE), mean ± std over variants and seeds (cells)")
+    out = config.results.with_suffix(".md")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(table)
+    click.echo(table)
+    click.echo(f"{summary['ok']} cells ok, {summary['error']} failed, {summary['skipped']} already done; "
+               f"{summary['wall_time_s']:.0f} s. Results: {config.results}; leaderboard: {out}")
+    if summary["error"]:
+        with ResultsStore(config.results) as store:
+            errors = [c for c in store.cells(suite=suite, status="error") if c.key.method in names]
+        for c in errors[:5]:
+            first = (c.error or "").strip().splitlines()[-1:] or [""]
+            click.echo(f"  failed: {c.key.method} {c.key.env}/{c.key.variant} {c.key.shots}-shot seed {c.key.seed}: {first[0]}", err=True)
+        sys.exit(1)

@@ -1,0 +1,445 @@
+"""Interop with the official iMuJoCo release layout (import it into a store, export a store as it).
+
+The official release (https://github.com/mpatacchiola/imujoco, files from zenodo) unzips into::
+
+    dataset/sac-<env>-<variant>.npz     key ``data``: rows ``[obs | action | ...]``, trajectories back to back
+    xml/<env>-<variant>.xml             the variant's MJCF
+    policies/sac-<env>-<variant>.zip    the SB3 SAC model that generated the trajectories
+
+Conventions, as in the release's ``sampler.py`` (``sac-hopper-massdec_25_leggeom.npz``):
+
+- ``<env>`` is lowercase: ``hopper``, ``halfcheetah``, ``walker2d``. Export writes exactly that; import
+  accepts any case (``HalfCheetah``, ``half_cheetah``). The release's naming of the base envs is not
+  documented: fsbench writes and reads ``<variant>`` = ``base`` for them (an assumption).
+- ``<variant>`` is the catalog id with underscores for dashes (``massdec_25_leggeom``); import accepts
+  either separator.
+- The rows of ``data`` start with the observation (Hopper 11 columns, HalfCheetah and Walker2d 17)
+  and the action (3, 6, 6). Further columns may follow; import ignores them, export writes one more,
+  the reward, so a file fsbench wrote reads in ``sampler.py`` unchanged.
+- Rows are ``trajectories x steps`` (100 x 1000 in the release), trajectory after trajectory.
+
+The release records neither rewards nor episode boundaries, so imported :class:`Trajectories` have
+``rewards`` NaN, ``terminated``/``truncated`` False and ``reset_seeds`` -1 everywhere: they are good
+for imitation (obs/action pairs), not for scoring a return. Imported data are a *suite* of their own
+(default name ``imujoco-official``): :func:`import_imujoco` writes a ``suite.json`` at the store root
+describing it (:class:`ImportedSuite`, the variants found), which :func:`load_imported_suite` reads
+back, so ``fsbench data status/verify/export --suite imujoco-official`` work like on a built suite.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsbench.errors import DataError, FsbenchError, UnknownNameError
+from fsbench.paths import data_home
+from fsbench.store import POLICY, POLICY_SB3, TRAJECTORIES, VARIANT_XML, Problem, Store, atomic_write, atomic_write_json
+from fsbench.suite import EvalConfig, RolloutConfig, SACConfig, Suite, Unit
+from fsbench.trajectories import Trajectories
+from fsbench.variants import ENVS, all_variants, get_variant
+
+DEFAULT_SUITE = "imujoco-official"
+"""The suite name imported official data are stored under unless told otherwise."""
+
+OFFICIAL_STEPS = 1000
+"""Steps per trajectory in the official release (``sampler.py``'s ``tot_steps``)."""
+
+DIMS: dict[str, tuple[int, int]] = {"Hopper": (11, 3), "HalfCheetah": (17, 6), "Walker2d": (17, 6)}
+"""(obs columns, action columns) at the start of every ``data`` row, per env."""
+
+FILE_ENV: dict[str, str] = {"Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d"}
+"""How each env is spelled in the release's file names (lowercase, as in ``sampler.py``)."""
+
+SUITE_FILE = "suite.json"
+"""The description of an imported suite, at its store root."""
+
+SUITE_FORMAT = "fsbench.imported-suite/1"
+
+_NAME_RE = re.compile(r"^(?:sac-)?(?P<env>[A-Za-z0-9_]+)-(?P<variant>[A-Za-z0-9_-]+)$")
+
+
+# ------------------------------------------------------------------------------------------ names
+
+
+def _canonical_env(token: str) -> str | None:
+    """``Hopper`` for ``hopper``/``HOPPER``, ``HalfCheetah`` for ``half_cheetah``...; None if unknown."""
+    folded = token.lower().replace("_", "")
+    for env in ENVS:
+        if env.lower() == folded:
+            return env
+    return None
+
+
+def file_stem(unit: Unit) -> str:
+    """``<env>-<variant>`` as the release spells it (``hopper-massdec_25_leggeom``, ``hopper-base``)."""
+    variant = "base" if unit.variant is None else unit.variant.id.replace("-", "_")
+    return f"{FILE_ENV[unit.env]}-{variant}"
+
+
+def parse_file_name(path: Path) -> Unit:
+    """The unit a release file (``sac-<env>-<variant>.npz``, ``<env>-<variant>.xml``...) belongs to.
+
+    Raises :class:`DataError` naming the file when the name does not follow the layout or names an
+    env or variant that is not in the iMuJoCo catalog.
+    """
+    m = _NAME_RE.match(path.stem)
+    env = _canonical_env(m["env"]) if m else None
+    if m is None or env is None:
+        raise DataError(f"cannot tell the env and variant from the file name {path.name!r} (expected "
+                        f"sac-<env>-<variant>{path.suffix} with env one of {', '.join(FILE_ENV.values())})", path)
+    vid = m["variant"].lower().replace("_", "-")
+    if vid == "base":
+        return Unit(env, None)
+    try:
+        return Unit(env, get_variant(env, vid))
+    except UnknownNameError as exc:
+        raise DataError(f"{path.name} names no iMuJoCo variant: {exc}", path) from exc
+
+
+def _index(folder: Path, suffix: str) -> dict[str, Path]:
+    """Release files of ``folder`` by unit key (files that do not parse are left to the caller)."""
+    out: dict[str, Path] = {}
+    if not folder.is_dir():
+        return out
+    for p in sorted(folder.iterdir()):
+        if p.is_file() and p.suffix.lower() == suffix:
+            try:
+                out[parse_file_name(p).key] = p
+            except DataError:
+                continue
+    return out
+
+
+# ------------------------------------------------------------------------------------------ suites
+
+
+@dataclass(frozen=True)
+class ImportedSuite(Suite):
+    """A suite whose data were imported rather than built: only the units found exist.
+
+    :meth:`Suite.units` lists a base unit for every env; the release may hold no base files, so
+    ``bases`` names the envs whose base unit was imported and :meth:`units` lists only those.
+    """
+
+    bases: tuple[str, ...] = ()
+    source: str = ""
+    """The directory the data were imported from (for the re-import command in error messages)."""
+
+    def units(self) -> list[Unit]:
+        out: list[Unit] = []
+        for env in self.envs:
+            if env in self.bases:
+                out.append(Unit(env, None))
+            out.extend(Unit(env, v) for v in self.variants_of(env))
+        return out
+
+
+def make_imported_suite(name: str, units: list[Unit], trajectories: int, steps: int, source: str = "") -> ImportedSuite:
+    """The :class:`ImportedSuite` holding ``units`` (any order; stored in catalog order).
+
+    The SAC configuration records what the paper states for the release (SB3 SAC defaults, 1e6
+    steps); fsbench never trains it.
+    """
+    order = {v: i for i, v in enumerate(all_variants())}
+    envs = tuple(e for e in ENVS if any(u.env == e for u in units))
+    variants = tuple(sorted({u.variant for u in units if u.variant is not None}, key=order.__getitem__))
+    bases = tuple(e for e in envs if any(u.env == e and u.is_base for u in units))
+    return ImportedSuite(
+        name=name, description=f"iMuJoCo data imported from the official release layout ({source or 'unknown source'})",
+        envs=envs, variants=variants, seed=0, sac=SACConfig(total_timesteps=1_000_000, checkpoint_every=50_000),
+        rollouts=RolloutConfig(trajectories=trajectories, steps=steps, deterministic=True),
+        evaluation=EvalConfig(runs=5, steps=OFFICIAL_STEPS), bases=bases, source=source)
+
+
+def _suite_to_json(suite: ImportedSuite) -> dict[str, Any]:
+    return {"format": SUITE_FORMAT, "suite": suite.to_dict()}
+
+
+def _suite_from_json(data: dict[str, Any], path: Path) -> ImportedSuite:
+    try:
+        if data.get("format") != SUITE_FORMAT:
+            raise ValueError(f"format {data.get('format')!r}, expected {SUITE_FORMAT!r}")
+        d = data["suite"]
+        from fsbench.variants import parse_variant
+
+        return ImportedSuite(
+            name=d["name"], description=d.get("description", ""), envs=tuple(d["envs"]),
+            variants=tuple(parse_variant(v) for v in d["variants"]), seed=int(d.get("seed", 0)),
+            sac=SACConfig(**d["sac"]), rollouts=RolloutConfig(**d["rollouts"]), evaluation=EvalConfig(**d["evaluation"]),
+            ship=bool(d.get("ship", False)), bases=tuple(d.get("bases", ())), source=str(d.get("source", "")))
+    except (KeyError, TypeError, ValueError, FsbenchError) as exc:
+        raise DataError(f"{SUITE_FILE} does not describe an imported suite ({exc})", path) from exc
+
+
+def suite_root(name: str, root: str | Path | None = None) -> Path:
+    """Where the store of suite ``name`` lives: ``root`` if given, else ``<data home>/suites/<name>``."""
+    return Path(root) if root is not None else data_home() / "suites" / name
+
+
+def load_imported_suite(name: str, root: str | Path | None = None) -> ImportedSuite | None:
+    """The imported suite ``name`` (from ``suite.json`` at its store root), or None if there is none."""
+    path = suite_root(name, root) / SUITE_FILE
+    if not path.exists():
+        return None
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataError(f"{SUITE_FILE} is not valid JSON ({exc})", path) from exc
+    suite = _suite_from_json(data, path)
+    if suite.name != name:
+        raise DataError(f"{SUITE_FILE} describes suite {suite.name!r}, not {name!r}", path)
+    return suite
+
+
+class ImportedStore(Store):
+    """A :class:`Store` of imported data: errors say to re-import, and policies are optional.
+
+    The release may lack a unit's SB3 zip (or fsbench was told to skip one that does not load), so a
+    unit is only expected to hold the policy files its manifest records.
+    """
+
+    suite: ImportedSuite
+
+    def __init__(self, suite: ImportedSuite, root: str | Path | None = None):
+        super().__init__(suite, root)
+
+    def rebuild_command(self, unit: Unit) -> str:
+        src = self.suite.source or "DIR"
+        return f"fsbench data import-imujoco {src} --suite {self.suite.name} --root {self.root}"
+
+    def verify(self, units: list[Unit] | None = None) -> list[Problem]:
+        problems = super().verify(units)
+        out = []
+        for p in problems:
+            if p.file == POLICY:
+                try:
+                    m = self.manifest(self.suite.unit(p.unit)) or {}
+                except DataError:
+                    m = {}
+                if m.get("import", {}).get("policy") is False:
+                    continue  # the release had no (usable) policy for this unit: not a fault of the store
+            out.append(p)
+        return out
+
+
+def open_store(suite: Suite, root: str | Path | None = None) -> Store:
+    """The right store class for ``suite``: :class:`ImportedStore` for imported suites."""
+    if isinstance(suite, ImportedSuite):
+        return ImportedStore(suite, root)
+    return Store(suite, root)
+
+
+# ------------------------------------------------------------------------------------------ import
+
+
+def read_data_file(path: Path, env: str, steps: int = OFFICIAL_STEPS) -> Trajectories:
+    """The trajectories of one release ``.npz`` (see the module docstring for what is unknown)."""
+    obs_dim, act_dim = DIMS[env]
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "data" not in z.files:
+                raise DataError(f"{path.name} has no array 'data' (it holds {', '.join(z.files) or 'nothing'})", path)
+            data = z["data"]
+    except DataError:
+        raise
+    except Exception as exc:  # zipfile.BadZipFile, ValueError (pickled object), OSError, EOFError...
+        raise DataError(f"cannot read {path.name} as an .npz file ({type(exc).__name__}: {exc})", path) from exc
+    if data.ndim != 2 or data.shape[1] < obs_dim + act_dim or not np.issubdtype(data.dtype, np.number):
+        raise DataError(f"{path.name}: 'data' has shape {data.shape} ({data.dtype}); a {env} file needs rows of at "
+                        f"least {obs_dim + act_dim} numbers ({obs_dim} obs + {act_dim} action)", path)
+    rows = data.shape[0]
+    if rows == 0 or rows % steps:
+        raise DataError(f"{path.name}: {rows} rows is not a whole number of {steps}-step trajectories", path)
+    head = np.asarray(data[:, :obs_dim + act_dim], dtype=np.float32)
+    if not np.all(np.isfinite(head)):
+        raise DataError(f"{path.name}: the obs/action columns hold NaN or infinite values", path)
+    n = rows // steps
+    obs = np.ascontiguousarray(head[:, :obs_dim].reshape(n, steps, obs_dim))
+    actions = np.ascontiguousarray(head[:, obs_dim:].reshape(n, steps, act_dim))
+    shape = (n, steps)
+    return Trajectories(obs, actions, np.full(shape, np.nan, np.float32), np.zeros(shape, bool), np.zeros(shape, bool),
+                        np.full(shape, -1, np.int64))
+
+
+def _check_xml(path: Path) -> bytes:
+    try:
+        data = path.read_bytes()
+        ET.fromstring(data)
+    except (OSError, ET.ParseError) as exc:
+        raise DataError(f"{path.name} is not a readable MJCF XML file ({exc})", path) from exc
+    return data
+
+
+def _convert_policy(path: Path, env: str, unit: Unit) -> tuple[bytes, bytes]:
+    """(the zip's bytes, the actor as policy.safetensors bytes); DataError naming the zip if it fails."""
+    import tempfile
+
+    from fsbench.policy import from_sb3_actor, save_weights
+
+    data = path.read_bytes()
+    try:
+        from stable_baselines3 import SAC
+
+        # learning-rate schedules of other SB3 versions may not unpickle; the actor does not need them
+        model = SAC.load(path, device="cpu", custom_objects={"learning_rate": 0.0, "lr_schedule": lambda _: 0.0})
+        net = from_sb3_actor(model.policy.actor)
+    except Exception as exc:  # noqa: BLE001 - any failure to load means the file is unusable here
+        raise DataError(f"cannot load {path.name} as an SB3 SAC model ({type(exc).__name__}: {exc}); pass "
+                        f"--skip-bad-policies to import the trajectories without it", path) from exc
+    if (net.obs_dim, net.act_dim) != DIMS[env]:
+        raise DataError(f"{path.name}: the policy maps {net.obs_dim} obs to {net.act_dim} actions, {env} has "
+                        f"{DIMS[env][0]} and {DIMS[env][1]}", path)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / POLICY
+        save_weights(net, out, {"unit": unit.key, "source": path.name})
+        return data, out.read_bytes()
+
+
+@dataclass
+class ImportReport:
+    """What :func:`import_imujoco` stored, per unit key."""
+
+    suite: ImportedSuite
+    root: Path
+    units: list[str] = field(default_factory=list)
+    policies: list[str] = field(default_factory=list)
+    skipped_policies: dict[str, str] = field(default_factory=dict)
+
+
+def import_imujoco(src: str | Path, suite_name: str = DEFAULT_SUITE, root: str | Path | None = None,
+                   steps: int = OFFICIAL_STEPS, skip_bad_policies: bool = False) -> ImportReport:
+    """Import a release directory ``src`` into the store of ``suite_name`` (see the module docstring).
+
+    Every ``dataset/*.npz`` becomes a unit; its ``xml/`` file is required for variants, its
+    ``policies/`` zip is optional (copied as ``policy_sb3.zip`` and converted to ``policy.safetensors``).
+    Everything is read and checked before anything is written, so a bad file leaves the store as it was.
+    """
+    from fsbench.builder import package_versions
+    from fsbench.store import sha256_file
+
+    from fsbench.suite import suite_names
+
+    if suite_name in suite_names():
+        raise FsbenchError(f"{suite_name!r} is a shipped suite fsbench builds; import into another --suite name "
+                           f"(default {DEFAULT_SUITE})")
+    src = Path(src).expanduser().resolve()
+    dataset = src / "dataset"
+    files = sorted(p for p in dataset.glob("*") if p.is_file() and p.suffix.lower() == ".npz") if dataset.is_dir() else []
+    if not files:
+        raise DataError(f"no iMuJoCo data files (dataset/sac-<env>-<variant>.npz) in {src}", dataset)
+    xmls, zips = _index(src / "xml", ".xml"), _index(src / "policies", ".zip")
+
+    staged: list[tuple[Unit, Path, Trajectories, Path | None, bytes | None, Path | None, tuple[bytes, bytes] | None]] = []
+    seen: dict[str, Path] = {}
+    skipped: dict[str, str] = {}
+    for path in files:
+        unit = parse_file_name(path)
+        if unit.key in seen:
+            raise DataError(f"{path.name} and {seen[unit.key].name} hold the same unit {unit.key}", path)
+        seen[unit.key] = path
+        traj = read_data_file(path, unit.env, steps)
+        xml_file = xmls.get(unit.key)
+        if unit.variant is not None and xml_file is None:
+            raise DataError(f"the MJCF of {unit.key} is missing", src / "xml" / f"{file_stem(unit)}.xml")
+        xml_bytes = _check_xml(xml_file) if xml_file is not None and unit.variant is not None else None
+        zip_file = zips.get(unit.key)
+        policy = None
+        if zip_file is not None:
+            try:
+                policy = _convert_policy(zip_file, unit.env, unit)
+            except DataError as exc:
+                if not skip_bad_policies:
+                    raise
+                skipped[unit.key] = str(exc)
+        staged.append((unit, path, traj, xml_file, xml_bytes, zip_file, policy))
+
+    counts = {(len(t), t.steps) for _, _, t, *_ in staged}
+    n_traj = min(n for n, _ in counts)
+    suite = make_imported_suite(suite_name, [s[0] for s in staged], n_traj, steps, str(src))
+    store = ImportedStore(suite, root)
+    existing = load_imported_suite(suite_name, store.root) if (store.root / SUITE_FILE).exists() else None
+    if existing is None and store.root.is_dir() and any(store.root.iterdir()):
+        raise FsbenchError(f"{store.root} already holds data that were not imported (suite {suite_name}); "
+                           f"import into another --suite or --root")
+    report = ImportReport(suite, store.root)
+    versions = package_versions()
+    for unit, path, traj, xml_file, xml_bytes, zip_file, policy in staged:
+        manifest: dict[str, Any] = {
+            "suite": suite.name, "unit": unit.key, "env": unit.env,
+            "variant": None if unit.variant is None else unit.variant.to_dict(),
+            "unit_config": suite.unit_config(unit), "unit_config_hash": suite.unit_config_hash(unit),
+            "versions": versions,
+            "import": {"format": "imujoco-official", "source": str(src),
+                       "files": {str(p.relative_to(src)): sha256_file(p) for p in (path, xml_file, zip_file) if p},
+                       "policy": policy is not None,
+                       "note": "the release records no rewards and no episode boundaries: rewards are NaN, "
+                               "terminated/truncated False, reset_seeds -1"},
+            "rollouts": {"trajectories": len(traj), "steps": traj.steps, "mean_return": None, "deterministic": True},
+        }
+        for old in (POLICY, POLICY_SB3, VARIANT_XML):  # a re-import must not keep files the source lost
+            (store.unit_dir(unit) / old).unlink(missing_ok=True)
+        store.put_file(unit, TRAJECTORIES, traj.to_bytes(), manifest)
+        if xml_bytes is not None:
+            store.put_file(unit, VARIANT_XML, xml_bytes, manifest)
+        if policy is not None:
+            store.put_file(unit, POLICY_SB3, policy[0], manifest)
+            store.put_file(unit, POLICY, policy[1], manifest)
+            report.policies.append(unit.key)
+        store.write_manifest(unit, manifest)
+        report.units.append(unit.key)
+    report.skipped_policies = skipped
+    atomic_write_json(store.root / SUITE_FILE, _suite_to_json(suite))
+    return report
+
+
+# ------------------------------------------------------------------------------------------ export
+
+
+def trajectories_to_rows(traj: Trajectories) -> np.ndarray:
+    """``data`` rows ``[obs | action | reward]`` (float32), trajectory after trajectory."""
+    n, t = len(traj), traj.steps
+    return np.concatenate([traj.obs.reshape(n * t, -1), traj.actions.reshape(n * t, -1),
+                           traj.rewards.reshape(n * t, 1)], axis=1).astype(np.float32)
+
+
+@dataclass
+class ExportReport:
+    """What :func:`export_imujoco` wrote (unit keys) and which units it left out, and why."""
+
+    out: Path
+    units: list[str] = field(default_factory=list)
+    policies: list[str] = field(default_factory=list)
+    skipped: dict[str, str] = field(default_factory=dict)
+
+
+def export_imujoco(store: Store, out: str | Path) -> ExportReport:
+    """Write the store's units in the release layout under ``out`` (see the module docstring).
+
+    Units never built are skipped (and listed); a unit whose files fail their checksums raises
+    :class:`DataError`. Base units have no XML in fsbench (their model is Gymnasium's), so none is written.
+    """
+    out = Path(out)
+    report = ExportReport(out)
+    for unit in store.suite.units():
+        if store.manifest(unit) is None:
+            report.skipped[unit.key] = "not built"
+            continue
+        stem = file_stem(unit)
+        traj = store.load_trajectories(unit)
+        buf = io.BytesIO()
+        np.savez(buf, data=trajectories_to_rows(traj))
+        atomic_write(out / "dataset" / f"sac-{stem}.npz", buf.getvalue())
+        if not unit.is_base:
+            atomic_write(out / "xml" / f"{stem}.xml", store.verified_path(unit, VARIANT_XML).read_bytes())
+        if store.has(unit, POLICY_SB3):
+            atomic_write(out / "policies" / f"sac-{stem}.zip", store.verified_path(unit, POLICY_SB3).read_bytes())
+            report.policies.append(unit.key)
+        report.units.append(unit.key)
+    return report

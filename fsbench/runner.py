@@ -1,0 +1,467 @@
+"""The runner: turns methods into comparable numbers over variants x shots x seeds.
+
+The grid is methods x envs x folds x variants x shots x seeds. Work happens in two kinds of tasks,
+both run by the same backends as the dataset builder (:mod:`fsbench.backends`):
+
+1. **pretrain** once per (method, env, seed), and per fold for methods with ``uses_folds``: the method
+   gets a :class:`~fsbench.method.PretrainContext` and the pretrained object is cached on disk
+   (keyed by method, config hash, dataset hash, env, fold, seed, device), so reruns skip it.
+2. **evaluate** one variant for one pretrained method: for each K, a deep copy of the pretrained
+   method is adapted on the K-shot support and predicts the query actions. The harness computes the
+   query loss (MSE over all query steps and action dims), the adapt wall time and, when
+   ``episodes > 0``, the adapted policy's mean return over ``episodes`` 1000-step blocks (reset when
+   an episode ends, deterministic actions) next to the target policy's return on the same seeds.
+
+A cell whose method raises, or returns wrong shapes or non-finite actions, is recorded as an error
+and the run goes on. Every finished cell is written to the results store in its own transaction;
+rerunning the same command skips finished cells (``force`` redoes them).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import pickle
+import platform
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsbench import __version__
+from fsbench.errors import DataError, FsbenchError, UnknownNameError
+from fsbench.paths import data_home
+from fsbench.store import POLICY, TRAJECTORIES, Store, atomic_write
+from fsbench.suite import Suite, Unit, get_suite
+from fsbench.tasks import DEFAULT_SHOTS, TaskKey, folds, query_indices, support_indices, task_seed
+
+PREDICT_CHUNK = 16384
+"""Query observations per ``predict`` call (bounded memory for 50-shot queries of 50k steps)."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What ``fsbench run`` evaluates; see ``fsbench run --help``."""
+
+    methods: tuple[str, ...]
+    suite: str = "mini"
+    shots: tuple[int, ...] = DEFAULT_SHOTS
+    seeds: int = 3
+    envs: tuple[str, ...] | None = None
+    variants: tuple[str, ...] | None = None
+    episodes: int = 0
+    workers: int = 1
+    backend: str = "local"
+    address: str | None = None
+    device: str = "cpu"
+    results: Path = Path("results/mini.sqlite")
+    force: bool = False
+    method_config: dict[str, dict[str, str]] = field(default_factory=dict)
+    """Per-method overrides ``{method: {key: value}}`` (``--method-config [METHOD.]KEY=VALUE``)."""
+    store_root: str | None = None
+    command: str = ""
+
+
+# ------------------------------------------------------------------------------------------ planning
+
+
+@dataclass(frozen=True)
+class PretrainJob:
+    method: str
+    config_hash: str
+    env: str
+    fold: str | None
+    seed: int
+    variants: tuple[str, ...]
+    """Variant keys evaluated with this pretrained state."""
+    train_variants: tuple[str, ...]
+    """Training-fold variant keys the method may learn from (empty without ``uses_folds``)."""
+
+    def cache_name(self, dataset_hash: str, device: str) -> str:
+        text = json.dumps([self.method, self.config_hash, dataset_hash, self.env, self.fold, self.seed, device])
+        return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+def _select_variants(suite: Suite, env: str, wanted: Sequence[str] | None) -> set[str]:
+    keys = {v.key for v in suite.variants_of(env)}
+    if not wanted:
+        return keys
+    out = set()
+    every = {v.key for v in suite.variants} | {v.id for v in suite.variants}
+    for w in wanted:
+        if w not in every:
+            raise UnknownNameError(f"variant of suite {suite.name}", w, [v.key for v in suite.variants],
+                                   f"fsbench data status --suite {suite.name}")
+        out |= {k for k in keys if k == w or k.split("/", 1)[1] == w}
+    return out
+
+
+def plan(suite: Suite, config: RunConfig, methods: dict[str, tuple[type, str]]) -> list[PretrainJob]:
+    """The pretraining jobs of the grid, each with the variants evaluated from it."""
+    envs = config.envs or suite.envs
+    for env in envs:
+        if env not in suite.envs:
+            raise UnknownNameError(f"env of suite {suite.name}", env, suite.envs)
+    jobs: list[PretrainJob] = []
+    for name, (cls, config_hash) in methods.items():
+        for env in envs:
+            selected = _select_variants(suite, env, config.variants)
+            for seed in range(config.seeds):
+                if getattr(cls, "uses_folds", False):
+                    for fold in folds(suite, env):
+                        test = tuple(v.key for v in fold.test if v.key in selected)
+                        if test:
+                            jobs.append(PretrainJob(name, config_hash, env, fold.category, seed, test,
+                                                    tuple(v.key for v in fold.train)))
+                else:
+                    test = tuple(v.key for v in suite.variants_of(env) if v.key in selected)
+                    if test:
+                        jobs.append(PretrainJob(name, config_hash, env, None, seed, test, ()))
+    return jobs
+
+
+def fold_of(suite: Suite, variant_key: str) -> str:
+    """The fold a variant is evaluated in: its own category."""
+    return suite.unit(variant_key).variant.category  # type: ignore[union-attr]
+
+
+# ------------------------------------------------------------------------------------------ worker side
+
+
+def _pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Path) -> Any:
+    import gymnasium as gym
+
+    from fsbench.envs import base_gym_id
+    from fsbench.method import PretrainContext, TrainingTask
+
+    suite = store.suite
+    base = Unit(job.env, None)
+    train_units = [suite.unit(k) for k in job.train_variants]
+
+    def training_tasks() -> list[TrainingTask]:
+        return [TrainingTask(u.key, u.variant.category, store.load_trajectories(u)) for u in train_units]  # type: ignore[union-attr]
+
+    env = gym.make(base_gym_id(job.env))
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+    finally:
+        env.close()
+    return PretrainContext(
+        suite=suite.name, env=job.env, base_env_id=base_gym_id(job.env), fold=job.fold, seed=job.seed,
+        device=device, cache_dir=cache_dir, observation_space=obs_space, action_space=act_space,  # type: ignore[arg-type]
+        _base_policy=lambda: store.load_policy(base), _training_tasks=training_tasks,
+    )
+
+
+def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, overrides: dict[str, str],
+                  device: str, cache_path: str) -> str:
+    """Pretrain ``job``'s method and pickle it to ``cache_path`` (a worker task). Returns the path."""
+    import torch
+
+    from fsbench.registry import instantiate
+
+    torch.set_num_threads(1)
+    store = Store(get_suite(suite_name), store_root)
+    method, _, _ = instantiate(job.method, overrides)
+    cache_dir = Path(cache_path).with_suffix(".d")
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    method.pretrain(_pretrain_context(store, job, device, cache_dir))
+    atomic_write(Path(cache_path), pickle.dumps(method))
+    return cache_path
+
+
+def _check_actions(a: Any, n: int, act_dim: int) -> np.ndarray:
+    if not isinstance(a, np.ndarray):
+        raise TypeError(f"predict returned {type(a).__name__}, expected a numpy array")
+    if a.shape != (n, act_dim):
+        raise ValueError(f"predict returned shape {a.shape}, expected {(n, act_dim)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"predict returned {int(np.sum(~np.isfinite(a)))} non-finite values")
+    return a.astype(np.float32, copy=False)
+
+
+def _predict_all(method: Any, obs: np.ndarray, act_dim: int) -> np.ndarray:
+    out = []
+    for start in range(0, len(obs), PREDICT_CHUNK):
+        chunk = obs[start:start + PREDICT_CHUNK].copy()
+        out.append(_check_actions(method.predict(chunk), len(chunk), act_dim))
+    return np.concatenate(out) if out else np.zeros((0, act_dim), np.float32)
+
+
+def reward_seed(suite: str, variant: str, seed: int) -> str:
+    """The name the reward episodes' reset seeds derive from (identical for target and adapted policy)."""
+    return f"{suite}/{variant}/reward/{seed}"
+
+
+def evaluate_task(job: PretrainJob, variant_key: str, shots: Sequence[int], suite_name: str, store_root: str | None,
+                  cache_path: str, episodes: int) -> list[dict[str, Any]]:
+    """Adapt and score one variant for every K in ``shots`` (a worker task); one dict per cell."""
+    import torch
+
+    from fsbench.builder import unit_env_factory
+    from fsbench.method import Support
+    from fsbench.rollouts import rollout
+
+    torch.set_num_threads(1)
+    suite = get_suite(suite_name)
+    store = Store(suite, store_root)
+    unit = suite.unit(variant_key)
+    traj = store.load_trajectories(unit)
+    pretrained = pickle.loads(Path(cache_path).read_bytes())
+    make = unit_env_factory(unit)
+    probe = make()
+    obs_space, act_space = probe.observation_space, probe.action_space
+    probe.close()
+    target_reward = None
+    if episodes > 0:
+        target = store.load_policy(unit)
+        _, stats = rollout(make, target.act, episodes, suite.evaluation.steps, reward_seed(suite.name, unit.key, job.seed), record=False)
+        target_reward = stats.mean_return
+    results = []
+    for k in shots:
+        task = TaskKey(suite.name, unit.key, k, job.seed)
+        started = time.time()
+        row: dict[str, Any] = {"method": job.method, "env": job.env, "fold": unit.variant.category,  # type: ignore[union-attr]
+                               "variant": unit.variant.id, "shots": k, "seed": job.seed,  # type: ignore[union-attr]
+                               "started": started, "target_reward": target_reward}
+        try:
+            method = copy.deepcopy(pretrained)
+            t0 = time.perf_counter()
+            if k > 0:
+                support = Support(traj[support_indices(task, len(traj))], obs_space, act_space, task_seed(task))  # type: ignore[arg-type]
+                method.adapt(support)
+            row["adapt_time_s"] = time.perf_counter() - t0
+            query = traj[query_indices(task, len(traj))]
+            q_obs, q_act = query.flat()
+            pred = _predict_all(method, q_obs, traj.act_dim)
+            row["query_loss"] = float(np.mean((pred.astype(np.float64) - q_act) ** 2))
+            if episodes > 0:
+                def act(o: np.ndarray, m: Any = method) -> np.ndarray:
+                    return _check_actions(m.predict(o.copy()), len(o), traj.act_dim)
+
+                _, stats = rollout(make, act, episodes, suite.evaluation.steps, reward_seed(suite.name, unit.key, job.seed), record=False)
+                row["reward"] = stats.mean_return
+                row["normalized_reward"] = stats.mean_return / target_reward if target_reward else None
+            row["status"] = "ok"
+        except Exception as exc:  # noqa: BLE001 - a failing plugin fails its cell, not the run
+            row["status"] = "error"
+            row["error"] = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__, limit=-4)).strip()
+        row["finished"] = time.time()
+        results.append(row)
+    return results
+
+
+# ------------------------------------------------------------------------------------------ driver
+
+
+def git_commit() -> str | None:
+    """The commit of the fsbench checkout, if it is one."""
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], check=False, cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None if out.returncode == 0 else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def ensure_data(store: Store, units: list[Unit], workers: int, progress: bool) -> None:
+    """Make sure every unit's policy is there and its trajectories exist, regenerating missing rollouts
+    of shipped policies (deterministically, cached in the data home). Missing policies are an error:
+    training SAC is ``fsbench data build``'s job, not the runner's."""
+    from fsbench.builder import build
+
+    missing = [u for u in units if not store.has(u, POLICY)]
+    if missing:
+        keys = ", ".join(u.key for u in missing)
+        raise DataError(f"suite {store.suite.name} has no policy for {keys}", store.root,
+                        f"fsbench data build --suite {store.suite.name}" + (f" --only {missing[0].key}" if len(missing) == 1 else ""))
+    todo = [u for u in units if not store.has(u, TRAJECTORIES)]
+    for u in todo:
+        if progress:
+            print(f"generating the rollouts of {u.key} from its policy (cached in {store.root})", file=sys.stderr)
+        build(store.suite, only=u.key, root=store.root, workers=1, progress=progress)
+    for u in units:
+        store.verified_path(u, TRAJECTORIES)
+
+
+def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
+    """Run the grid of ``config``; returns a summary (cells done/skipped/failed, wall time, run id)."""
+    from fsbench.backends import run_local, run_ray
+    from fsbench.registry import get_method, instantiate
+    from fsbench.results import CellKey, CellResult, ResultsStore, RunRecord
+
+    t_start = time.time()
+    suite = get_suite(config.suite)
+    store = Store(suite, config.store_root)
+    bad_shots = [k for k in config.shots if k < 0 or k >= suite.rollouts.trajectories]
+    if bad_shots:
+        raise FsbenchError(f"shots {bad_shots} impossible: suite {suite.name} has {suite.rollouts.trajectories} "
+                           "trajectories per variant and at least one must remain for the query")
+    methods: dict[str, tuple[type, str]] = {}
+    configs: dict[str, Any] = {}
+    for name in config.methods:
+        entry = get_method(name)
+        inst, cfg, chash = instantiate(name, config.method_config.get(name))
+        methods[name] = (type(inst), chash)
+        configs[name] = (entry, cfg)
+    jobs = plan(suite, config, methods)
+    needed = {Unit(j.env, None) for j in jobs}
+    needed |= {suite.unit(k) for j in jobs for k in (*j.variants, *j.train_variants)}
+    ensure_data(store, sorted(needed, key=lambda u: u.key), config.workers, progress)
+    dataset_hash = store.dataset_hash()
+
+    results = ResultsStore(config.results)
+    run_ids = {}
+    from fsbench.builder import package_versions
+    from fsbench.method import config_dict
+
+    for name, (entry, cfg) in configs.items():
+        run_ids[name] = results.start_run(RunRecord(
+            run_id="", fsbench_version=__version__, git_commit=git_commit(), method=name,
+            method_config=config_dict(cfg), config_hash=methods[name][1], suite=suite.name,
+            manifest_hash=dataset_hash, package_versions={
+                **package_versions(), "python": platform.python_version(),
+                f"plugin:{name}": f"{entry.distribution} {entry.version}"},
+            device=config.device, command=config.command or " ".join(sys.argv)))
+
+    # what is left to do
+    done = {name: results.done_keys(name, methods[name][1]) for name in methods} if not config.force else {n: set() for n in methods}
+    work: list[tuple[PretrainJob, str, list[int]]] = []
+    skipped = 0
+    for job in jobs:
+        for vkey in job.variants:
+            vid = vkey.split("/", 1)[1]
+            left = []
+            for k in config.shots:
+                key = CellKey(job.method, suite.name, job.env, fold_of(suite, vkey), vid, k, job.seed)
+                if key in done[job.method]:
+                    skipped += 1
+                else:
+                    left.append(k)
+            if left:
+                work.append((job, vkey, left))
+    total_cells = sum(len(w[2]) for w in work)
+
+    def execute(fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None) -> tuple[list[Any], dict[int, str]]:
+        if config.backend == "ray":
+            return run_ray(fn, tasks, config.workers, config.address, poll)
+        if config.backend == "local":
+            return run_local(fn, tasks, config.workers, poll)
+        raise FsbenchError(f"unknown backend {config.backend!r}: choose local or ray")
+
+    # 1. pretraining (cached)
+    cache_root = data_home() / "pretrained" / suite.name
+    pending_jobs = sorted({w[0] for w in work}, key=lambda j: (j.method, j.env, str(j.fold), j.seed))
+    cache_of = {j: str(cache_root / j.method / f"{j.cache_name(dataset_hash, config.device)}.pkl") for j in pending_jobs}
+    to_pretrain = [j for j in pending_jobs if not Path(cache_of[j]).exists()]
+    pretrain_errors: dict[PretrainJob, str] = {}
+    if to_pretrain:
+        bar = _bar(progress, len(to_pretrain), "pretraining")
+        _, failed = execute(pretrain_task, [(j, suite.name, config.store_root, config.method_config.get(j.method, {}),
+                                             config.device, cache_of[j]) for j in to_pretrain],
+                            (lambda fin: _update(bar, len(fin))) if bar else None)
+        if bar:
+            bar.close()
+        pretrain_errors = {to_pretrain[i]: e for i, e in failed.items()}
+
+    # 2. evaluation, written cell by cell as tasks finish
+    counts = {"ok": 0, "error": 0}
+
+    def save(rows: list[dict[str, Any]], job: PretrainJob) -> None:
+        for row in rows:
+            key = CellKey(row["method"], suite.name, row["env"], row["fold"], row["variant"], row["shots"], row["seed"])
+            results.record(CellResult(
+                key=key, status=row["status"], query_loss=row.get("query_loss"), adapt_time_s=row.get("adapt_time_s"),
+                reward=row.get("reward"), target_reward=row.get("target_reward"),
+                normalized_reward=row.get("normalized_reward"), error=row.get("error"), run_id=run_ids[row["method"]],
+                config_hash=methods[row["method"]][1], started_at=_iso(row.get("started")), finished_at=_iso(row.get("finished"))))
+            counts[row["status"]] += 1
+
+    eval_work = []
+    for job, vkey, left in work:
+        if job in pretrain_errors:
+            now = time.time()
+            save([{"method": job.method, "env": job.env, "fold": fold_of(suite, vkey), "variant": vkey.split("/", 1)[1],
+                   "shots": k, "seed": job.seed, "status": "error", "error": "pretrain failed: " + pretrain_errors[job],
+                   "started": now, "finished": now} for k in left], job)
+        else:
+            eval_work.append((job, vkey, left))
+    bar = _bar(progress, sum(len(w[2]) for w in eval_work), "cells")
+    tasks = [(job, vkey, left, suite.name, config.store_root, cache_of[job], config.episodes) for job, vkey, left in eval_work]
+    if config.backend == "local" and config.workers <= 1:
+        for job, vkey, left, *rest in tasks:  # in-process: each task's cells are saved as soon as it ends
+            try:
+                rows = evaluate_task(job, vkey, left, *rest)
+            except Exception as exc:  # noqa: BLE001 - e.g. unpicklable pretrained state
+                rows = _task_error_rows(suite, job, vkey, left, exc)
+            save(rows, job)
+            _update(bar, counts["ok"] + counts["error"] - 0)
+    else:
+        saved: set[int] = set()
+        # run tasks in batches of `workers` so finished cells reach the store while the rest runs
+        batch = max(1, config.workers) * 2
+        for start in range(0, len(tasks), batch):
+            chunk = tasks[start:start + batch]
+            rows_list, failed = execute(evaluate_task, chunk)
+            ok_idx = [i for i in range(len(chunk)) if i not in failed]
+            for i, rows in zip(ok_idx, rows_list, strict=True):
+                save(rows, chunk[i][0])
+                saved.add(start + i)
+            for i, err in failed.items():
+                job, vkey, left = chunk[i][:3]
+                save(_task_error_rows(suite, job, vkey, left, RuntimeError(err)), job)
+            _update(bar, counts["ok"] + counts["error"])
+    if bar:
+        bar.close()
+    for rid in run_ids.values():
+        results.finish_run(rid)
+    summary = {"cells": total_cells, "ok": counts["ok"], "error": counts["error"], "skipped": skipped,
+               "wall_time_s": time.time() - t_start, "run_ids": run_ids, "results": str(config.results),
+               "dataset_hash": dataset_hash}
+    results.close()
+    return summary
+
+
+def _iso(t: float | None) -> str | None:
+    import datetime as dt
+
+    return None if t is None else dt.datetime.fromtimestamp(t, dt.UTC).isoformat(timespec="seconds")
+
+
+def _task_error_rows(suite: Suite, job: PretrainJob, vkey: str, left: list[int], exc: BaseException) -> list[dict[str, Any]]:
+    now = time.time()
+    msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+    return [{"method": job.method, "env": job.env, "fold": fold_of(suite, vkey), "variant": vkey.split("/", 1)[1],
+             "shots": k, "seed": job.seed, "status": "error", "error": msg, "started": now, "finished": now} for k in left]
+
+
+def _bar(enabled: bool, total: int, desc: str) -> Any:
+    if not enabled or total == 0:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="cell" if desc == "cells" else "job")
+
+
+def _update(bar: Any, n: int) -> None:
+    if bar is not None:
+        bar.n = n
+        bar.refresh()
+
+
+__all__ = [
+    "PretrainJob",
+    "RunConfig",
+    "ensure_data",
+    "evaluate_task",
+    "git_commit",
+    "plan",
+    "pretrain_task",
+    "run",
+]

@@ -1,0 +1,60 @@
+"""Multi-Task: behavioural cloning on the pooled training-fold variants, then the shared adaptation (paper, App. "Multi-Task")."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fsbench.method import PretrainContext
+from fsbench.seeding import derive_seed
+from fsbench.training import BCConfig, FitResult, fit
+
+from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
+
+
+class MultiTask(PolicyMethod):
+    """One network fitted to every training-fold variant's trajectories at once (the same data
+    Meta-Learning sees), from a Glorot initialisation drawn from the pretrain seed."""
+
+    @dataclass(frozen=True)
+    class Config(AdaptationConfig):
+        """Pretraining schedule (paper, App. "Multi-Task") plus the shared adaptation protocol."""
+
+        pretrain_epochs: int = 50
+        """Passes over the pooled training data (paper: 50)."""
+        pretrain_lr: float = 0.01
+        """Initial Adam learning rate (paper: 0.01)."""
+        pretrain_milestones: tuple[float, ...] = (0.5, 0.74)
+        """Fractions of the epochs after which the lr is halved: 50 epochs -> after epochs 25 and 37
+        (paper: "divided by half at 25 and 37 epochs"; 0.75 would give 37 too, 0.74 states it exactly)."""
+        pretrain_weight_decay: float = 1e-5
+        """Adam weight decay (the paper names none for Multi-Task; the adaptation protocol's 1e-5)."""
+        pretrain_batch_size: int = 1024
+        """Minibatch size (the paper gives none). A mini-suite fold pools ~3 variants x 100 x 1000 =
+        300k samples, so 50 epochs are 15M samples: at 256 that is ~59k Adam steps (~3 min on a CPU
+        core), at 1024 ~15k steps and ~1.7x the CPU throughput (measured: 140k vs 80k samples/s on one
+        loaded core), i.e. under 2 min. The larger batch also damps the noise of the high lr 0.01;
+        300 steps per epoch are still plenty for the milestone schedule."""
+
+    uses_folds = True
+
+    def pretrain(self, ctx: PretrainContext) -> None:
+        cfg = self.config
+        self.device = ctx.device
+        tasks = ctx.training_tasks()
+        if not tasks:
+            raise ValueError("Multi-Task needs at least one training variant (ctx.training_tasks() is empty)")
+        flats = [t.trajectories.flat() for t in tasks]
+        obs = np.concatenate([o for o, _ in flats])
+        actions = np.concatenate([a for _, a in flats])
+        self.pretrain_keys = [t.key for t in tasks]
+        self.net = glorot_network(obs.shape[1], actions.shape[1], derive_seed("multitask", "init", ctx.seed), ctx.device)
+        self.pretrain_result: FitResult = fit(self.net, obs, actions, self.pretraining(),
+                                              seed=derive_seed("multitask", "pretrain", ctx.seed))
+
+    def pretraining(self) -> BCConfig:
+        """The pretraining schedule as a :class:`fsbench.training.BCConfig`."""
+        cfg = self.config
+        return BCConfig(epochs=cfg.pretrain_epochs, lr=cfg.pretrain_lr, weight_decay=cfg.pretrain_weight_decay,
+                        milestones=tuple(cfg.pretrain_milestones), batch_size=cfg.pretrain_batch_size)

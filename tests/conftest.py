@@ -1,0 +1,61 @@
+"""Test isolation: a private data home, and no MUJOCO_LOG.TXT in the working directory."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fsbench_home(tmp_path_factory: pytest.TempPathFactory):
+    """Point ``FSBENCH_HOME`` at a per-session temp dir, so tests never write to the user's cache."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FSBENCH_HOME", str(tmp_path_factory.mktemp("fsbench_home")))
+        yield
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _mujoco_warnings_to_stderr():
+    """MuJoCo writes its warnings (e.g. HalfCheetah-v5's deprecated ``settotalmass``) to MUJOCO_LOG.TXT in
+    the working directory unless a handler is set; send them to (captured) stderr instead."""
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda msg: sys.stderr.write(f"MuJoCo warning: {msg}\n"))
+    yield
+    mujoco.set_mju_user_warning(previous)
+
+
+# ------------------------------------------------------------------------------------------ built tiny suite
+
+
+class BuiltTiny:
+    """The ``tiny`` suite built once per session (local backend, 2 workers) into a private store root.
+
+    Tests that only read it use ``root`` directly; tests that corrupt or rebuild files copy it first
+    (:meth:`copy`), so one ~20 s build serves the whole session.
+    """
+
+    def __init__(self, root, report):
+        self.root = root
+        self.report = report
+
+    def copy(self, dest):
+        """A private copy of the built store under ``dest`` (returns its root)."""
+        import shutil
+
+        shutil.copytree(self.root, dest)
+        return dest
+
+
+@pytest.fixture(scope="session")
+def built_tiny(tmp_path_factory: pytest.TempPathFactory, _fsbench_home) -> BuiltTiny:
+    """Build ``tiny`` with the local backend (workers=2) into a session temp dir (FSBENCH_HOME is private)."""
+    from fsbench.builder import build
+    from fsbench.suite import get_suite
+
+    root = tmp_path_factory.mktemp("built") / "tiny"
+    report = build(get_suite("tiny"), backend="local", workers=2, root=root, progress=False)
+    assert not report.failed, report.failed
+    return BuiltTiny(root, report)
