@@ -166,6 +166,21 @@ def _train_sac(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
     return model
 
 
+def canonical_safetensors(data: bytes) -> bytes:
+    """``data`` (a safetensors file) with its JSON header's keys sorted, so equal weights give equal bytes.
+
+    safetensors keeps ``__metadata__`` in a Rust ``HashMap``, whose iteration order is randomised per
+    process: the same network saved by two processes differs in its header, hence in its sha256, which
+    made policy files of the same seed differ across workers and backends. Sorting the keys (the header
+    is re-padded with spaces to 8 bytes, as safetensors does) changes nothing a reader sees.
+    """
+    n = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 8)
+    return len(text).to_bytes(8, "little") + text + data[8 + n:]
+
+
 def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[str, Any]:
     """Build (or finish building) one unit; returns ``{"manifest": ..., "files": {name: bytes}}``.
 
@@ -206,7 +221,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
         net = from_sb3_actor(model.policy.actor)
         tmpw = store.work_dir(unit) / "final_policy.safetensors"
         save_weights(net, tmpw, {"unit": unit.key, "suite": suite.name})
-        store.put_file(unit, POLICY, tmpw.read_bytes(), manifest)
+        store.put_file(unit, POLICY, canonical_safetensors(tmpw.read_bytes()), manifest)
         tmpw.unlink()
         manifest.pop("evaluation", None)
         store.write_manifest(unit, manifest)

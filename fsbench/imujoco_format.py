@@ -281,6 +281,7 @@ def _convert_policy(path: Path, env: str, unit: Unit) -> tuple[bytes, bytes]:
     """(the zip's bytes, the actor as policy.safetensors bytes); DataError naming the zip if it fails."""
     import tempfile
 
+    from fsbench.builder import canonical_safetensors
     from fsbench.policy import from_sb3_actor, save_weights
 
     data = path.read_bytes()
@@ -299,7 +300,7 @@ def _convert_policy(path: Path, env: str, unit: Unit) -> tuple[bytes, bytes]:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / POLICY
         save_weights(net, out, {"unit": unit.key, "source": path.name})
-        return data, out.read_bytes()
+        return data, canonical_safetensors(out.read_bytes())
 
 
 @dataclass

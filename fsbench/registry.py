@@ -29,6 +29,7 @@ import dataclasses
 import importlib
 import importlib.metadata
 import inspect
+import itertools
 import re
 import textwrap
 from collections.abc import Mapping
@@ -114,7 +115,7 @@ class MethodEntry:
 
     @property
     def description(self) -> str:
-        """The first line of the class docstring (imports the plugin; a failure is described, not raised)."""
+        """The class docstring's summary (imports the plugin; a failure is described, not raised)."""
         try:
             cls = self.load()
         except PluginLoadError as exc:
@@ -123,15 +124,18 @@ class MethodEntry:
 
 
 def class_summary(cls: type) -> str:
-    """First line of ``cls``'s *own* docstring ("" if it has none).
+    """The summary of ``cls``'s *own* docstring: its first paragraph on one line ("" if none).
 
-    ``inspect.getdoc`` would fall back to a base class's docstring, so a method subclassing the
-    ``Method`` protocol would be described as "A few-shot imitation method".
+    The first paragraph rather than the first line, because a summary that wraps onto a second line
+    would otherwise be cut mid-sentence. ``inspect.getdoc`` is not used: it falls back to a base
+    class's docstring, so a method subclassing the ``Method`` protocol would be described as
+    "A few-shot imitation method".
     """
     doc = cls.__dict__.get("__doc__")
     if not isinstance(doc, str) or not doc.strip():
         return ""
-    return inspect.cleandoc(doc).splitlines()[0].strip()
+    paragraph = inspect.cleandoc(doc).strip().split("\n\n")[0]
+    return " ".join(paragraph.split())
 
 
 @dataclass(frozen=True)
@@ -275,8 +279,21 @@ def instantiate(name: str, overrides: Mapping[str, str] | None = None) -> tuple[
         raise UnknownNameError(f"config key of method {name!r}", exc.name, exc.choices,
                                f"fsbench methods show {name}") from exc
     except (ValueError, TypeError) as exc:
-        raise MethodConfigError(f"invalid --method-config for method {name!r}: {exc}") from exc
+        raise _config_error(name, cls, overrides or {}, exc) from exc
     return cls(config), config, config_hash(name, entry, config)
+
+
+def _config_error(name: str, cls: type, overrides: Mapping[str, str], exc: Exception) -> MethodConfigError:
+    """Name the override that failed: the conversion's own message ("could not convert string to
+    float: 'big'") does not say which key it was."""
+    from fsbench.method import method_config
+
+    for key, value in overrides.items():
+        try:
+            method_config(cls, {key: value})
+        except (ValueError, TypeError) as one:
+            return MethodConfigError(f"invalid value {value!r} for config key {key!r} of method {name!r}: {one}")
+    return MethodConfigError(f"invalid --method-config for method {name!r}: {exc}")
 
 
 @dataclass(frozen=True)
@@ -326,7 +343,7 @@ def field_docs(cls: type) -> dict[str, str]:
         if node is None:
             continue
         body = node.body
-        for stmt, nxt in zip(body, body[1:], strict=False):
+        for stmt, nxt in itertools.pairwise(body):
             if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
                     and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
                     and isinstance(nxt.value.value, str)):

@@ -9,9 +9,10 @@ before a run, on real env data generated on the fly (no built dataset needed)::
     check_method(MyMethod)                      # or a zero-arg factory, or a registered name
 
 Each check is also a public function a plugin author can call alone in their own tests
-(:func:`check_protocol`, :func:`check_predict_shapes`, :func:`check_finite`,
-:func:`check_action_range`, :func:`check_input_unmodified`, :func:`check_zero_shot`,
-:func:`check_no_carry_over`, :func:`check_determinism`, :func:`check_batch_independence`...). A
+(:func:`check_protocol`, :func:`check_deepcopy`, :func:`check_pickle`, :func:`check_predict_shapes`,
+:func:`check_finite`, :func:`check_action_range`, :func:`check_input_unmodified`,
+:func:`check_zero_shot`, :func:`check_no_carry_over`, :func:`check_determinism`,
+:func:`check_batch_independence`...). A
 failure raises :class:`MethodCheckError` (an ``AssertionError``, so pytest shows it as a test failure)
 naming the check.
 
@@ -32,12 +33,12 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import functools
 import random
 import tempfile
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -76,13 +77,17 @@ class CheckReport:
     passed: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     seconds: dict[str, float] = field(default_factory=dict)
+    """Time spent in each check (a check run on several inputs is summed)."""
+    data_seconds: float = 0.0
+    """Time spent generating the check data (0 when ``ctx`` and ``supports`` were given, or cached)."""
 
     @property
     def total_seconds(self) -> float:
-        return sum(self.seconds.values())
+        return self.data_seconds + sum(self.seconds.values())
 
     def __str__(self) -> str:
-        text = f"{self.method}: {len(self.passed)} checks passed in {self.total_seconds:.1f} s ({', '.join(self.passed)})"
+        text = (f"{self.method}: {len(self.passed)} checks passed in {self.total_seconds:.1f} s "
+                f"({', '.join(self.passed)})")
         if self.skipped:
             text += f"; skipped: {', '.join(self.skipped)}"
         return text
@@ -140,7 +145,7 @@ def _numpy_act(net: Any) -> Callable[[np.ndarray], np.ndarray]:
     return act
 
 
-@lru_cache(maxsize=8)
+@functools.lru_cache(maxsize=8)
 def _generate(env: str, seed: int, shots: int, steps: int) -> tuple[Any, ...]:
     """Rollouts of random target policies: (base net, training tasks, support trajectories, query obs, fold).
 
@@ -312,12 +317,33 @@ def check_deepcopy(pretrained: Any, obs: np.ndarray | None = None) -> Any:
     if clone is pretrained or type(clone) is not type(pretrained):
         raise MethodCheckError("deepcopy", f"copy.deepcopy returned {clone!r}, not a new {type(pretrained).__name__}")
     if obs is not None:
-        a, b = _predict("deepcopy", pretrained, obs), _predict("deepcopy", clone, obs)
+        # Loose conversion: the output's type and shape are check_predict_shapes' business.
+        with global_rng(0):
+            a = np.asarray(_call("deepcopy", "predict", pretrained.predict, obs.copy()))
+        with global_rng(0):
+            b = np.asarray(_call("deepcopy", "predict (on the copy)", clone.predict, obs.copy()))
         if not _same(a, b):
             raise MethodCheckError("deepcopy", "a deep copy of the pretrained method predicts differently from the "
                                                f"original (max |diff| {_max_diff(a, b):.3g}): state lost in "
                                                "__deepcopy__/__getstate__?")
     return clone
+
+
+def check_pickle(pretrained: Any, obs: np.ndarray | None = None) -> None:
+    """The pretrained method survives ``pickle`` (the runner caches pretrained methods as pickles and
+    ships them to worker processes), and the unpickled copy predicts the same when ``obs`` is given."""
+    import pickle
+
+    data = _call("pickle", "pickle.dumps(pretrained method)", pickle.dumps, pretrained)
+    clone = _call("pickle", "pickle.loads", pickle.loads, data)
+    if obs is not None:
+        with global_rng(0):
+            a = np.asarray(_call("pickle", "predict", pretrained.predict, obs.copy()))
+        with global_rng(0):
+            b = np.asarray(_call("pickle", "predict (on the unpickled copy)", clone.predict, obs.copy()))
+        if not _same(a, b):
+            raise MethodCheckError("pickle", "the unpickled pretrained method predicts differently from the original "
+                                             f"(max |diff| {_max_diff(a, b):.3g}): state lost in __getstate__?")
 
 
 def check_adapt(pretrained: Any, support: Support) -> Any:
@@ -379,7 +405,11 @@ def check_input_unmodified(method: Any, obs: np.ndarray) -> None:
 def check_zero_shot(pretrained: Any, obs: np.ndarray, action_space: gym.spaces.Box) -> None:
     """The pretrained method predicts valid actions before any ``adapt`` (the zero-shot baseline, and
     what :func:`check_no_carry_over` compares against)."""
-    out = _predict("zero_shot", pretrained, obs)
+    try:
+        out = _predict("zero_shot", pretrained, obs)
+    except MethodCheckError as exc:
+        raise MethodCheckError("zero_shot", f"{exc.message} (before any adapt; if the method cannot act before "
+                                            "adapt, check it with zero_shot=False)") from exc.__cause__
     act_dim = _act_dim(action_space)
     if out.shape != (len(obs), act_dim):
         raise MethodCheckError("zero_shot", f"before adapt, predict returned shape {out.shape}, "
@@ -513,7 +543,8 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
     observations. ``zero_shot=False`` is for methods that cannot predict before ``adapt`` (the
     runner never asks them to); it skips the zero-shot check and the pretrained-state comparison.
 
-    Runs in a few seconds for a cheap method (pretraining twice and adapting about ten times).
+    Runs in a few seconds for a cheap method: it pretrains three times and adapts seven times, on
+    supports of 1 and 3 trajectories of 50 steps; data generation adds about a second, once per process.
     """
     cls, factory, label = _resolve(method)
     if factory is not None and (config is not None or overrides):
@@ -531,7 +562,7 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
     if cls is not None:
         step("protocol", check_protocol, cls)
         cfg = config if config is not None else method_config(cls, overrides)
-        factory = lambda: cls(cfg)  # noqa: E731
+        factory = functools.partial(cls, cfg)
     assert factory is not None
     with tempfile.TemporaryDirectory(prefix="fsbench-check-") as tmp:
         first = step("construct", lambda: _call("construct", "constructing the method", factory))
@@ -539,9 +570,12 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
             step("protocol", check_protocol, type(first))
         uses_folds = bool(type(first).uses_folds)
         if ctx is None or supports is None:
-            data = make_check_data(env, seed=seed, uses_folds=uses_folds, cache_dir=Path(tmp) / "data")
-            ctx = ctx or data.ctx
-            supports = supports or data.supports
+            start = time.perf_counter()
+            data = make_check_data(ctx.env if ctx is not None else env, seed=seed, uses_folds=uses_folds,
+                                   cache_dir=Path(tmp) / "data")
+            report.data_seconds = time.perf_counter() - start
+            ctx = data.ctx if ctx is None else ctx
+            supports = data.supports if supports is None else supports
             query = query_obs if query_obs is not None else data.query_obs
         else:
             query = query_obs if query_obs is not None else np.concatenate([s.obs for s in supports])[:LARGE_BATCH]
@@ -557,7 +591,8 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
 
         step("pretrain", check_pretrain, first, ctx)
         pretrained = first
-        step("deepcopy", check_deepcopy, pretrained, query[:64] if zero_shot else None)
+        step("deepcopy", check_deepcopy, pretrained)
+        step("pickle", check_pickle, pretrained)
         adapted = [step("adapt", check_adapt, pretrained, s) for s in (one_shot, support_a)]
         for m in adapted:
             step("predict_shapes", check_predict_shapes, m, query, act_dim)
@@ -568,6 +603,8 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
         step("input_unmodified", check_input_unmodified, adapted[-1], query)
         if zero_shot:
             step("zero_shot", check_zero_shot, pretrained, query, ctx.action_space)
+            step("deepcopy", check_deepcopy, pretrained, query[:64])
+            step("pickle", check_pickle, pretrained, query[:64])
         else:
             report.skipped.append("zero_shot")
         step("no_carry_over", check_no_carry_over, pretrained, support_a, support_b, query, zero_shot)
@@ -579,6 +616,6 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
 __all__ = [
     "ATOL", "CheckData", "CheckReport", "MethodCheckError", "check_action_range", "check_adapt",
     "check_batch_independence", "check_deepcopy", "check_determinism", "check_finite", "check_input_unmodified",
-    "check_method", "check_no_carry_over", "check_predict_shapes", "check_pretrain", "check_protocol",
+    "check_method", "check_no_carry_over", "check_pickle", "check_predict_shapes", "check_pretrain", "check_protocol",
     "check_zero_shot", "global_rng", "make_check_data",
 ]

@@ -22,9 +22,9 @@ from fsbench.rollouts import rollout
 from fsbench.trajectories import Trajectories
 
 fsbench_methods = pytest.importorskip("fsbench_methods", reason="install the plugin: pip install -e methods --no-deps")
-from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch  # noqa: E402
-from fsbench_methods import maml as maml_module  # noqa: E402
-from fsbench_methods import multitask as multitask_module  # noqa: E402
+from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch
+from fsbench_methods import maml as maml_module
+from fsbench_methods import multitask as multitask_module
 
 ENTRY_POINTS = {"scratch": Scratch, "finetune": FineTuning, "headft": HeadFineTuning, "maml": MAML,
                 "multitask": MultiTask}
@@ -32,6 +32,17 @@ BASE_ID = "fsbench/Hopper-base-v0"
 TRAINING = {"Hopper/massinc-200-torsogeom": "mass", "Hopper/jointdec-50-thighjoint": "joint"}
 HELD_OUT = "Hopper/lengthinc-100-footgeom"
 TRAJ, STEPS = 4, 40
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """These networks and batches are tiny: one intra-op thread is fastest, and on a machine whose cores
+    are busy more threads mostly wait for each other (measured: a 20-epoch fit of 150 samples takes
+    60 ms on one thread, 2-3 s on two)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 def _random_net(seed: int, obs_dim: int = 11, act_dim: int = 3) -> PolicyNetwork:
@@ -270,7 +281,7 @@ def test_task_sampler_splits_each_variant_into_support_and_query():
     tasks = [TrainingTask("Hopper/a", "mass", _marked(1.0, n=6, steps=50)),
              TrainingTask("Hopper/b", "joint", _marked(2.0, n=4, steps=50))]
     sampler = maml_module.TaskSampler(tasks, shots=2, support_samples=32, query_samples=32)
-    xs, ys, xq, yq = sampler.sample(200, np.random.default_rng(0))
+    xs, ys, xq, _ = sampler.sample(200, np.random.default_rng(0))
     assert xs.shape == (200, 32, 11) and ys.shape == (200, 32, 3) and xq.shape == (200, 32, 11)
     variants = set()
     for b in range(200):
@@ -314,8 +325,8 @@ def test_first_order_gradient_matches_an_explicit_loop():
         torch.testing.assert_close(losses[b], query.detach())
         for k, p in task_net.named_parameters():
             expected[k] += p.grad / 3
-    for k in expected:
-        torch.testing.assert_close(grads[k], expected[k], rtol=1e-4, atol=1e-6)
+    for k, value in expected.items():
+        torch.testing.assert_close(grads[k], value, rtol=1e-4, atol=1e-6)
 
 
 def test_first_order_step_descends_the_true_maml_objective():

@@ -9,9 +9,12 @@ whole is usable).
 from __future__ import annotations
 
 import click
-from tabulate import tabulate
+from tabulate import tabulate  # type: ignore[import-untyped]
 
 from fsbench import registry
+
+DOC_WIDTH = 72
+"""Wrap width of a config field's description in ``methods show`` (some are a paragraph long)."""
 
 
 def _rows() -> list[list[str]]:
@@ -62,5 +65,6 @@ def show(name: str) -> None:
         return
     click.echo("  config (override with --method-config KEY=VALUE):")
     table = [[f.name, f.type, f.default, f.doc.replace("\n", " ")] for f in fields]
-    text = tabulate(table, headers=["key", "type", "default", "description"], tablefmt="simple")
+    text = tabulate(table, headers=["key", "type", "default", "description"], tablefmt="simple",
+                    maxcolwidths=[None, None, None, DOC_WIDTH])
     click.echo("\n".join("    " + line for line in text.splitlines()))

@@ -8,7 +8,6 @@ from dataclasses import dataclass
 from torch import nn
 
 from fsbench.method import PretrainContext
-
 from fsbench_methods.common import AdaptationConfig, PolicyMethod
 
 

@@ -18,7 +18,6 @@ from torch.func import functional_call, grad, grad_and_value, vmap
 from fsbench.method import PretrainContext, TrainingTask
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed, rng
-
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
 
 TaskBatch = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]

@@ -9,7 +9,6 @@ import numpy as np
 from fsbench.method import PretrainContext
 from fsbench.seeding import derive_seed
 from fsbench.training import BCConfig, FitResult, fit
-
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
 
 
@@ -32,15 +31,14 @@ class MultiTask(PolicyMethod):
         """Adam weight decay (the paper names none for Multi-Task; the adaptation protocol's 1e-5)."""
         pretrain_batch_size: int = 1024
         """Minibatch size (the paper gives none). A mini-suite fold pools ~3 variants x 100 x 1000 =
-        300k samples, so 50 epochs are 15M samples: at 256 that is ~59k Adam steps (~3 min on a CPU
-        core), at 1024 ~15k steps and ~1.7x the CPU throughput (measured: 140k vs 80k samples/s on one
-        loaded core), i.e. under 2 min. The larger batch also damps the noise of the high lr 0.01;
-        300 steps per epoch are still plenty for the milestone schedule."""
+        300k samples, so 50 epochs are 15M samples: ~59k Adam steps at 256 but ~15k at 1024, which
+        runs ~1.9x faster on a CPU core (measured on one loaded core: ~2.5 min vs ~4.6 min per (env,
+        fold, seed)) and far better on a GPU. The larger batch also damps the noise of the high
+        lr 0.01; 293 steps per epoch are still plenty for the milestone schedule."""
 
     uses_folds = True
 
     def pretrain(self, ctx: PretrainContext) -> None:
-        cfg = self.config
         self.device = ctx.device
         tasks = ctx.training_tasks()
         if not tasks:

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 
 from fsbench.method import PretrainContext, Support
 from fsbench.seeding import derive_seed
-
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
 
 

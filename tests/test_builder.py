@@ -1,0 +1,255 @@
+"""The dataset builder on ``tiny``: both backends build complete, identical units; manifests record the
+provenance; the SB3 zip and the safetensors actor agree; a SIGKILLed build resumes from its checkpoint;
+a finished build is not redone; and the ``fsbench data build/status`` commands report all of it.
+
+``tiny`` is built once per session with the local backend (``built_tiny`` in conftest.py). The kill
+test uses a throwaway one-unit suite with more SAC steps, so the kill lands between checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from fsbench import builder
+from fsbench.builder import build, build_unit, checkpoint_steps, read_progress, rollout_seed, unit_complete
+from fsbench.store import MANIFEST, POLICY, POLICY_SB3, TRAJECTORIES, VARIANT_XML, Store, sha256_file
+from fsbench.suite import Suite, get_suite
+
+TINY_KEYS = ["Hopper/base", "Hopper/massinc-200-torsogeom", "Hopper/jointdec-50-thighjoint",
+             "Hopper/lengthdec-50-footgeom", "Hopper/frictiondec-50-footgeom"]
+
+# A one-unit suite that trains long enough to be killed between checkpoints. It is not a shipped suite,
+# so both the killed subprocess and the resuming test point ``builder.get_suite`` at it.
+KILL_SUITE_CODE = """
+from fsbench.suite import EvalConfig, RolloutConfig, SACConfig, Suite
+KILL_SUITE = Suite(name="killtest", description="kill and resume", envs=("Hopper",), variants=(), seed=0,
+                   sac=SACConfig(total_timesteps=1000, checkpoint_every=200,
+                                 kwargs={"learning_starts": 100, "batch_size": 64}),
+                   rollouts=RolloutConfig(trajectories=4, steps=20), evaluation=EvalConfig(runs=2, steps=20))
+"""
+
+
+def kill_suite() -> Suite:
+    ns: dict = {}
+    exec(KILL_SUITE_CODE, ns)
+    return ns["KILL_SUITE"]
+
+
+def _cli(*args: str):
+    from fsbench.cli import cli
+
+    return CliRunner().invoke(cli, list(args))
+
+
+def _mtimes(root: Path) -> dict[str, int]:
+    return {str(p.relative_to(root)): p.stat().st_mtime_ns for p in root.rglob("*") if p.is_file()}
+
+
+# ------------------------------------------------------------------------------------------ local build
+
+
+def test_local_build_is_complete(built_tiny) -> None:
+    assert sorted(built_tiny.report.built) == sorted(TINY_KEYS) and built_tiny.report.failed == {}
+    store = Store(get_suite("tiny"), built_tiny.root)
+    for unit in store.suite.units():
+        assert unit_complete(store, unit)
+        assert not list(store.work_dir(unit).glob("ckpt-*")), "checkpoints are removed once the policy is final"
+        assert read_progress(store, unit)["stage"] == "done"
+    assert not store.has(store.suite.unit("Hopper/base"), VARIANT_XML)
+
+
+def test_manifest_records_provenance(built_tiny) -> None:
+    suite = get_suite("tiny")
+    store = Store(suite, built_tiny.root)
+    for unit in suite.units():
+        m = store.manifest(unit)
+        assert m is not None
+        assert m["unit_config"] == suite.unit_config(unit) and m["unit_config_hash"] == suite.unit_config_hash(unit)
+        assert m["sac_config"]["kwargs"] == {"learning_starts": 100, "batch_size": 64}
+        assert m["training"]["seed"] == builder.sac_seed(suite, unit)
+        assert m["training"]["total_timesteps"] == 400 and m["training"]["resumed_from"] == []
+        assert m["training"]["wall_time_s"] > 0 and m["training"]["steps_per_s"] > 0
+        assert m["rollouts"]["seed"] == rollout_seed(suite, unit)
+        assert {"fsbench", "mujoco", "gymnasium", "stable-baselines3", "torch", "numpy"} <= set(m["versions"])
+        expected = {POLICY, POLICY_SB3, TRAJECTORIES} | (set() if unit.is_base else {VARIANT_XML})
+        assert set(m["files"]) == expected
+        for name, entry in m["files"].items():
+            assert entry["sha256"] == sha256_file(store.unit_dir(unit) / name)
+        for key in ("mean_return", "std_return", "mean_forward_distance", "mean_episodes"):
+            assert np.isfinite(m["evaluation"][key]) and np.isfinite(m["rollouts"][key])
+        assert m["evaluation"]["blocks"] == 2 and m["rollouts"]["trajectories"] == 60
+        traj = store.load_trajectories(unit)
+        assert (len(traj), traj.steps, traj.obs_dim, traj.act_dim) == (60, 50, 11, 3)
+        assert m["rollouts"]["mean_return"] == pytest.approx(float(traj.episode_returns().mean()), rel=1e-5)
+
+
+def test_sb3_zip_and_safetensors_policy_agree(built_tiny) -> None:
+    from stable_baselines3 import SAC
+
+    store = Store(get_suite("tiny"), built_tiny.root)
+    for unit in store.suite.units():
+        model = SAC.load(store.verified_path(unit, POLICY_SB3), device="cpu")
+        net = store.load_policy(unit)
+        obs = store.load_trajectories(unit).obs[:4].reshape(-1, 11)
+        sb3, _ = model.predict(obs, deterministic=True)
+        np.testing.assert_allclose(sb3, net.act(obs), atol=1e-6, rtol=0)
+
+
+def test_trajectories_regenerate_identically_from_the_policy_file(built_tiny) -> None:
+    """Same policy file + same seed names -> the very same trajectories, in another process and run."""
+    from fsbench.rollouts import rollout
+
+    suite = get_suite("tiny")
+    store = Store(suite, built_tiny.root)
+    unit = suite.unit("Hopper/jointdec-50-thighjoint")
+    net = store.load_policy(unit)
+    stored = store.load_trajectories(unit)
+    again, _ = rollout(builder.unit_env_factory(unit), net.act, suite.rollouts.trajectories, suite.rollouts.steps,
+                       rollout_seed(suite, unit))
+    assert again is not None and again.to_bytes() == stored.to_bytes()
+
+
+# ------------------------------------------------------------------------------------------ ray backend
+
+
+def test_ray_backend_builds_the_same_units(built_tiny, tmp_path: Path) -> None:
+    pytest.importorskip("ray")
+    suite = get_suite("tiny")
+    root = tmp_path / "ray"
+    report = build(suite, backend="ray", workers=2, root=root, progress=False)
+    assert report.failed == {} and sorted(report.built) == sorted(TINY_KEYS)
+    ray_store, local_store = Store(suite, root), Store(suite, built_tiny.root)
+    assert ray_store.verify() == []
+    for unit in suite.units():
+        assert unit_complete(ray_store, unit)
+        a, b = ray_store.manifest(unit), local_store.manifest(unit)
+        # SAC on CPU, one thread, same seed: the trained actor is bit-identical across backends, and so
+        # are the trajectories and the evaluation. (policy_sb3.zip is not: SB3 stores the wall-clock
+        # ``start_time`` and zip entry timestamps in it; its weights are compared below.)
+        for name in (POLICY, TRAJECTORIES) + (() if unit.is_base else (VARIANT_XML,)):
+            assert a["files"][name]["sha256"] == b["files"][name]["sha256"], f"{unit.key}/{name} differs"
+        assert a["evaluation"] == b["evaluation"] and a["rollouts"] == b["rollouts"]
+    from stable_baselines3 import SAC
+
+    unit = suite.unit("Hopper/base")
+    pa = SAC.load(ray_store.verified_path(unit, POLICY_SB3), device="cpu").policy.state_dict()
+    pb = SAC.load(local_store.verified_path(unit, POLICY_SB3), device="cpu").policy.state_dict()
+    assert pa.keys() == pb.keys() and all(bool((pa[k] == pb[k]).all()) for k in pa)
+
+
+# ------------------------------------------------------------------------------------------ resume, restart
+
+
+def test_killed_build_resumes_from_its_checkpoint(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    suite = kill_suite()
+    unit = suite.unit("Hopper/base")
+    root = tmp_path / "killtest"
+    store = Store(suite, root)
+    code = (KILL_SUITE_CODE + "\nimport sys\nimport fsbench.builder as b\nb.get_suite = lambda name: KILL_SUITE\n"
+            "b.build_unit('killtest', 'Hopper/base', sys.argv[1])\n")
+    proc = subprocess.Popen([sys.executable, "-c", code, str(root)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.time() + 300
+        while checkpoint_steps(store, unit) == 0:
+            assert proc.poll() is None, f"build ended before its first checkpoint: {proc.stdout.read().decode()[-2000:]}"
+            assert time.time() < deadline, "no checkpoint within 300 s"
+            time.sleep(0.05)
+        proc.kill()  # SIGKILL: no cleanup handlers run
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -9
+    ckpt = checkpoint_steps(store, unit)
+    assert 200 <= ckpt < 1000 and ckpt % 200 == 0
+    assert store.manifest(unit) is None and not unit_complete(store, unit)
+    assert read_progress(store, unit)["stage"] == "sac"
+
+    monkeypatch.setattr(builder, "get_suite", lambda name: suite)
+    result = build_unit("killtest", "Hopper/base", str(root))
+    m = store.manifest(unit)
+    assert m == result["manifest"]
+    assert m["training"]["resumed_from"] == [ckpt] and m["training"]["total_timesteps"] == 1000
+    assert unit_complete(store, unit) and store.verify() == []
+    assert checkpoint_steps(store, unit) == 0 and not list(store.work_dir(unit).glob("ckpt-*"))
+
+
+def test_finished_build_redoes_nothing(built_tiny, tmp_path: Path) -> None:
+    root = built_tiny.copy(tmp_path / "tiny")
+    before = _mtimes(root)
+    report = build(get_suite("tiny"), workers=2, root=root, progress=False)
+    assert report.built == [] and report.failed == {} and sorted(report.skipped) == sorted(TINY_KEYS)
+    assert _mtimes(root) == before
+    res = _cli("data", "build", "--suite", "tiny", "--root", str(root), "--workers", "2")
+    assert res.exit_code == 0, res.output
+    assert "0 built, 5 skipped (already complete), 0 failed" in res.output
+    assert _mtimes(root) == before
+
+
+def test_cli_build_failure_exits_1(built_tiny, tmp_path: Path) -> None:
+    """A unit whose stored configuration differs is refused by its worker; the command reports it."""
+    root = built_tiny.copy(tmp_path / "tiny")
+    unit_dir = root / "Hopper" / "lengthdec-50-footgeom"
+    m = json.loads((unit_dir / MANIFEST).read_text())
+    m["unit_config_hash"] = "f" * 64
+    del m["evaluation"]  # incomplete, so the builder has to look at it
+    (unit_dir / MANIFEST).write_text(json.dumps(m))
+    res = _cli("data", "build", "--suite", "tiny", "--root", str(root), "--only", "Hopper/lengthdec-50-footgeom",
+               "--no-progress")
+    assert res.exit_code == 1, res.output
+    assert "1 failed" in res.output and "FAILED   Hopper/lengthdec-50-footgeom" in res.output
+    assert "different tiny configuration" in res.output
+
+
+# ------------------------------------------------------------------------------------------ status
+
+
+def test_cli_status_of_a_built_suite(built_tiny) -> None:
+    res = _cli("data", "status", "--suite", "tiny", "--root", str(built_tiny.root))
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert lines[0].split()[:8] == ["unit", "state", "progress", "return/1k", "dist/1k", "traj", "return", "train"]
+    for key in TINY_KEYS:
+        row = next(line for line in lines if line.startswith(key + " "))
+        assert " built " in row and row.rstrip().endswith("home")
+    assert lines[-1].startswith(f"tiny: 5 units: 5 built (home: {built_tiny.root}")
+
+
+def test_cli_status_in_progress_interrupted_missing(built_tiny, tmp_path: Path) -> None:
+    import shutil
+
+    root = built_tiny.copy(tmp_path / "tiny")
+    store = Store(get_suite("tiny"), root)
+    running, killed, gone = (store.suite.unit(k) for k in TINY_KEYS[1:4])
+    for unit, pid, age in ((running, os.getpid(), 0.0), (killed, 2**22 + 12345, 3600.0)):
+        shutil.rmtree(store.unit_dir(unit))
+        work = store.work_dir(unit)
+        work.mkdir(parents=True)
+        (work / "progress.json").write_text(json.dumps(
+            {"stage": "sac", "done": 250, "total": 400, "time": time.time() - age, "pid": pid}))
+        (work / "checkpoint.json").write_text(json.dumps({"steps": 200, "dir": "ckpt-200"}))
+    shutil.rmtree(store.unit_dir(gone))
+    res = _cli("data", "status", "--suite", "tiny", "--root", str(root))
+    assert res.exit_code == 0, res.output
+    rows = {line.split()[0]: line for line in res.output.splitlines() if line.startswith("Hopper/")}
+    assert "in progress" in rows[running.key] and "sac 250/400 steps, checkpoint at 200" in rows[running.key]
+    assert "interrupted" in rows[killed.key] and "checkpoint at 200" in rows[killed.key]
+    assert "missing" in rows[gone.key]
+    assert "tiny: 5 units: 2 built, 1 in progress, 1 interrupted, 1 missing" in res.output
+
+
+def test_cli_unknown_suite() -> None:
+    from fsbench.errors import UnknownNameError
+
+    res = _cli("data", "status", "--suite", "tinyy")
+    assert isinstance(res.exception, UnknownNameError) and "'tiny'" in str(res.exception)
