@@ -6,7 +6,7 @@ with the paper's protocol: 20 epochs, Adam, batch 256) on K = 1, 10, 25, 50 supp
 Fine-Tuning (head only), and a large square float32 matmul for the peak.
 
 FLOPs counted (multiply-adds x 2; biases, activations, loss and Adam ignored):
-- ``W`` = weights of the Linear layers = obs*256 + 256*256 + 256*act (Hopper: 69,376); ``H`` = head weights.
+- ``W`` = weights of the Linear layers = obs*256 + 256*256 + 256*act (Hopper: 69,120); ``H`` = head weights.
 - forward: 2W per sample; full backward: 4W (input and weight gradients); so a training sample of
   Fine-Tuning costs 6W FLOPs, of Head Fine-Tuning 2W + 2H (backward stops at the head: weight gradient only).
 - matmul peak: 2 n^3 FLOPs for an (n, n) @ (n, n) product.
@@ -21,20 +21,23 @@ threads, can collapse (threads wait for preempted peers), which the 1-thread row
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import platform
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from fsbench_methods import FineTuning, HeadFineTuning
 
 import fsbench
 from fsbench.method import PretrainContext, Support, method_config
 from fsbench.policy import PolicyNetwork
 from fsbench.trajectories import Trajectories
-from fsbench_methods import FineTuning, HeadFineTuning
 
 STEPS = 1000
 """Steps per trajectory (one shot) in the imujoco and mini suites."""
@@ -45,10 +48,11 @@ def _sync(device: str) -> None:
         torch.cuda.synchronize()
 
 
-def best_time(fn: Callable[[], object], repeats: int, device: str) -> float:
-    """Best wall-clock seconds of ``repeats`` calls (after one warm-up call)."""
-    fn()
-    _sync(device)
+def best_time(fn: Callable[[], object], repeats: int, device: str, warmup: bool = True) -> float:
+    """Best wall-clock seconds of ``repeats`` calls (after one untimed warm-up call if ``warmup``)."""
+    if warmup:
+        fn()
+        _sync(device)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -98,32 +102,33 @@ def main() -> None:
     print(f"{args.env}: obs {obs_dim}, act {act_dim}, W = {weights:,} weights (head {head:,}); FLOPs/sample: "
           f"finetune 6W = {flops['finetune']:,}, headft 2W+2H = {flops['headft']:,}; "
           f"{args.epochs} epochs, batch 256, best of {args.repeats}")
-    rows = []
+    ctx = PretrainContext(
+        suite="bench", env=args.env, base_env_id=f"fsbench/{args.env}-base-v0", fold=None, seed=0,
+        device=args.device, cache_dir=Path(tempfile.gettempdir()), observation_space=env.observation_space,  # type: ignore[arg-type]
+        action_space=env.action_space, _base_policy=lambda: PolicyNetwork(obs_dim, act_dim),  # type: ignore[arg-type]
+        _training_tasks=list)
+    methods = {}
+    for name, cls in (("finetune", FineTuning), ("headft", HeadFineTuning)):
+        methods[name] = cls(method_config(cls, {"adapt_epochs": args.epochs}))
+        methods[name].pretrain(ctx)
+
+    def adapt(method: FineTuning, support: Support) -> None:
+        copy.deepcopy(method).adapt(support)  # what the runner does per task
+
     for t in threads:
         torch.set_num_threads(t)
         peak = matmul_peak(args.matmul, 3, args.device)
         print(f"threads {t}: float32 matmul {args.matmul}^3 peak {peak:.1f} GFLOP/s")
+        warm = Support(fake_trajectories(1, obs_dim, act_dim, 0), env.observation_space, env.action_space, 0)  # type: ignore[arg-type]
+        for method in methods.values():
+            adapt(method, warm)
         for k in shots:
-            traj = fake_trajectories(k, obs_dim, act_dim, seed=k)
-            support = Support(traj, env.observation_space, env.action_space, seed=k)  # type: ignore[arg-type]
-            for name, cls in (("finetune", FineTuning), ("headft", HeadFineTuning)):
-                ctx = PretrainContext(
-                    suite="bench", env=args.env, base_env_id=f"fsbench/{args.env}-base-v0", fold=None, seed=0,
-                    device=args.device, cache_dir=None, observation_space=env.observation_space,  # type: ignore[arg-type]
-                    action_space=env.action_space, _base_policy=lambda: PolicyNetwork(obs_dim, act_dim),  # type: ignore[arg-type]
-                    _training_tasks=list)
-                method = cls(method_config(cls, {"adapt_epochs": args.epochs}))
-                method.pretrain(ctx)
-
-                def adapt(m=method) -> None:
-                    import copy
-
-                    copy.deepcopy(m).adapt(support)
-
-                seconds = best_time(adapt, args.repeats, args.device)
+            support = Support(fake_trajectories(k, obs_dim, act_dim, seed=k), env.observation_space,  # type: ignore[arg-type]
+                              env.action_space, seed=k)  # type: ignore[arg-type]
+            for name, method in methods.items():
+                seconds = best_time(lambda m=method, s=support: adapt(m, s), args.repeats, args.device, warmup=False)
                 samples = args.epochs * k * STEPS / seconds
                 gflops = samples * flops[name] / 1e9
-                rows.append((t, k, name, seconds, samples, gflops, 100 * gflops / peak))
                 print(f"  K={k:>2} {name:<8} {seconds:7.2f} s  {samples:10,.0f} samples/s  {gflops:6.1f} GFLOP/s"
                       f"  {100 * gflops / peak:5.1f} % of peak", flush=True)
 

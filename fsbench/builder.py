@@ -29,7 +29,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from fsbench.errors import FsbenchError
+from fsbench.errors import DataError, FsbenchError
 from fsbench.seeding import derive_seed
 from fsbench.store import (
     MANIFEST,
@@ -40,6 +40,7 @@ from fsbench.store import (
     Store,
     atomic_write,
     atomic_write_json,
+    sha256_file,
 )
 from fsbench.suite import Suite, Unit, get_suite
 
@@ -121,6 +122,8 @@ def _train_sac(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
     seed = sac_seed(suite, unit)
     ptr = work / "checkpoint.json"
     state = json.loads(ptr.read_text()) if ptr.exists() else None
+    if state is None:  # a fresh start (also after a corrupt policy): no wall time or resumes of an old run
+        manifest["training"] = {"wall_time_s": 0.0, "resumed_from": []}
     train = manifest.setdefault("training", {"wall_time_s": 0.0, "resumed_from": []})
     device = "cpu"
     if state is not None:
@@ -184,7 +187,10 @@ def canonical_safetensors(data: bytes) -> bytes:
 def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[str, Any]:
     """Build (or finish building) one unit; returns ``{"manifest": ..., "files": {name: bytes}}``.
 
-    Runs in a worker process (local pool or Ray). Each stage whose artifact exists is skipped.
+    Runs in a worker process (local pool or Ray). Each stage whose artifact exists and matches its
+    recorded sha256 is skipped; a corrupt or missing artifact is redone (that is what the rebuild
+    command in a :class:`~fsbench.errors.DataError` promises), and so is everything of a unit whose
+    manifest is unreadable.
     """
     import torch
 
@@ -192,7 +198,10 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
     suite = get_suite(suite_name)
     unit = suite.unit(unit_key)
     store = Store(suite, root)
-    manifest = store.manifest(unit) or {}
+    try:
+        manifest = store.manifest(unit) or {}
+    except DataError:  # unreadable manifest: its checksums are lost, so nothing on disk can be trusted
+        manifest = {}
     if manifest.get("unit_config_hash") not in (None, suite.unit_config_hash(unit)):
         raise FsbenchError(f"{unit.key} was built with a different {suite.name} configuration; "
                            f"delete {store.unit_dir(unit)} to rebuild it")
@@ -203,14 +212,14 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
                          "total_timesteps": suite.sac.steps_for(unit.env), "kwargs": suite.sac.kwargs}})
     manifest.setdefault("versions", package_versions())
 
-    if unit.variant is not None and not store.has(unit, VARIANT_XML):
+    if unit.variant is not None and not _intact(store, unit, manifest, VARIANT_XML):
         from fsbench.variants import variant_xml
 
         store.put_file(unit, VARIANT_XML, variant_xml(unit.variant).encode(), manifest)
         store.write_manifest(unit, manifest)
 
     model = None
-    if not (store.has(unit, POLICY) and store.has(unit, POLICY_SB3)):
+    if not (_intact(store, unit, manifest, POLICY) and _intact(store, unit, manifest, POLICY_SB3)):
         from fsbench.policy import from_sb3_actor, save_weights
 
         model = _train_sac(suite, unit, store, manifest)
@@ -226,7 +235,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
         manifest.pop("evaluation", None)
         store.write_manifest(unit, manifest)
 
-    if "evaluation" not in manifest or TRAJECTORIES not in manifest.get("files", {}) or not store.has(unit, TRAJECTORIES):
+    if "evaluation" not in manifest or not _intact(store, unit, manifest, TRAJECTORIES):
         from fsbench.rollouts import rollout
 
         act = _policy_act(store, unit, suite, model)
@@ -237,7 +246,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
             manifest["evaluation"] = {**stats.to_dict(), "steps_per_block": suite.evaluation.steps,
                                       "protocol": "blocks of steps, reset when an episode ends, deterministic actions"}
             store.write_manifest(unit, manifest)
-        if not store.has(unit, TRAJECTORIES):
+        if not _intact(store, unit, manifest, TRAJECTORIES):
             _write_progress(store, unit, "rollouts", 0, suite.rollouts.trajectories)
             traj, stats = rollout(make, act, suite.rollouts.trajectories, suite.rollouts.steps, rollout_seed(suite, unit))
             store.put_file(unit, TRAJECTORIES, traj.to_bytes(), manifest)  # type: ignore[union-attr]
@@ -252,6 +261,13 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
     files = {name: (store.file_path(unit, name) or Path("/nonexistent")).read_bytes()
              for name in manifest.get("files", {})}
     return {"unit": unit.key, "manifest": manifest, "files": files}
+
+
+def _intact(store: Store, unit: Unit, manifest: dict[str, Any], name: str) -> bool:
+    """Whether ``name`` is recorded in ``manifest``, readable, and matches the recorded sha256."""
+    entry = manifest.get("files", {}).get(name)
+    path = store.file_path(unit, name)
+    return entry is not None and path is not None and sha256_file(path) == entry["sha256"]
 
 
 def _policy_act(store: Store, unit: Unit, suite: Suite, model: Any) -> Callable[[Any], Any]:
@@ -272,9 +288,13 @@ def adopt(store: Store, result: dict[str, Any]) -> None:
     for name, data in result["files"].items():
         path = store.unit_dir(unit) / name
         entry = manifest["files"][name]
-        if not path.exists() or path.stat().st_size != entry["bytes"]:
+        if not path.exists() or sha256_file(path) != entry["sha256"]:  # a same-size corrupt file too
             atomic_write(path, data)
-    if store.manifest(unit) != manifest:
+    try:
+        current = store.manifest(unit)
+    except DataError:
+        current = None
+    if current != manifest:
         store.write_manifest(unit, manifest)
     (store.unit_dir(unit) / MANIFEST).touch()
 
@@ -290,11 +310,23 @@ class BuildReport:
     wall_time_s: float
 
 
-def unit_complete(store: Store, unit: Unit) -> bool:
-    """Whether every artifact of ``unit`` is recorded and present."""
-    m = store.manifest(unit)
+def unit_complete(store: Store, unit: Unit, verify: bool = True) -> bool:
+    """Whether every artifact of ``unit`` is recorded, present and (``verify``) matches its sha256.
+
+    :func:`build` skips complete units, so a corrupt file or an unreadable manifest must make a unit
+    incomplete, or the rebuild command a DataError names would do nothing. ``verify=False`` skips the
+    hashing (for a quick status).
+    """
+    try:
+        m = store.manifest(unit)
+    except DataError:
+        return False
     names = [POLICY, POLICY_SB3, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML])
-    return bool(m and "evaluation" in m and all(store.has(unit, n) for n in names))
+    if not (m and "evaluation" in m):
+        return False
+    if verify:
+        return all(_intact(store, unit, m, n) for n in names)
+    return all(n in m.get("files", {}) and store.file_path(unit, n) is not None for n in names)
 
 
 def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str | None = None,

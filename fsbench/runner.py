@@ -281,6 +281,7 @@ def ensure_data(store: Store, units: list[Unit], workers: int, progress: bool) -
         keys = ", ".join(u.key for u in missing)
         raise DataError(f"suite {store.suite.name} has no policy for {keys}", store.root,
                         f"fsbench data build --suite {store.suite.name}" + (f" --only {missing[0].key}" if len(missing) == 1 else ""))
+    units = [u for u in units if not u.is_base]  # base units: only the policy is used
     todo = [u for u in units if not store.has(u, TRAJECTORIES)]
     for u in todo:
         if progress:

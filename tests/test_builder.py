@@ -196,6 +196,53 @@ def test_finished_build_redoes_nothing(built_tiny, tmp_path: Path) -> None:
     assert _mtimes(root) == before
 
 
+def test_rebuild_repairs_corrupt_units(built_tiny, tmp_path: Path) -> None:
+    """The command a DataError names really repairs the unit: corrupt files and manifests are redone.
+
+    A retrained policy (same seed, CPU, one thread) is bit-identical to the original, so the repaired
+    store holds the very same policy and trajectory files.
+    """
+    suite = get_suite("tiny")
+    root = built_tiny.copy(tmp_path / "tiny")
+    store = Store(suite, root)
+    before = {u.key: store.manifest(u)["files"] for u in suite.units()}
+    damaged = {"Hopper/base": POLICY, "Hopper/jointdec-50-thighjoint": TRAJECTORIES,
+               "Hopper/frictiondec-50-footgeom": MANIFEST}
+    for key, name in damaged.items():
+        path = store.unit_dir(suite.unit(key)) / name
+        data = bytearray(path.read_bytes())
+        if name == MANIFEST:
+            data = data[:-40]  # a flipped byte may leave valid JSON; a truncated manifest never is
+        else:
+            data[len(data) // 2] ^= 0x01
+        path.write_bytes(bytes(data))
+        assert not unit_complete(store, suite.unit(key))
+    report = build(suite, workers=2, root=root, progress=False)
+    assert report.failed == {} and sorted(report.built) == sorted(damaged)
+    assert store.verify() == []
+    for unit in suite.units():
+        after = store.manifest(unit)["files"]
+        for name in (POLICY, TRAJECTORIES):
+            assert after[name]["sha256"] == before[unit.key][name]["sha256"], f"{unit.key}/{name}"
+    m = store.manifest(suite.unit("Hopper/base"))
+    assert m["training"]["resumed_from"] == [] and m["training"]["total_timesteps"] == 400
+
+
+def test_canonical_safetensors_is_stable(tmp_path: Path) -> None:
+    from safetensors.torch import load
+
+    from fsbench.builder import canonical_safetensors
+    from fsbench.policy import PolicyNetwork, save_weights
+
+    path = tmp_path / "p.safetensors"
+    save_weights(PolicyNetwork(11, 3, (8,)), path, {f"k{i}": i for i in range(20)})
+    raw = path.read_bytes()
+    once = canonical_safetensors(raw)
+    assert canonical_safetensors(once) == once and int.from_bytes(once[:8], "little") % 8 == 0
+    a, b = load(raw), load(once)
+    assert a.keys() == b.keys() and all(bool((a[k] == b[k]).all()) for k in a)
+
+
 def test_cli_build_failure_exits_1(built_tiny, tmp_path: Path) -> None:
     """A unit whose stored configuration differs is refused by its worker; the command reports it."""
     root = built_tiny.copy(tmp_path / "tiny")

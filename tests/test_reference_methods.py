@@ -118,8 +118,12 @@ def test_entry_points_name_the_five_classes():
 
 @pytest.mark.parametrize("name", sorted(ENTRY_POINTS))
 def test_config_is_a_documented_dataclass_with_paper_adaptation(name):
+    registry = pytest.importorskip("fsbench.registry")
     cls = ENTRY_POINTS[name]
+    assert registry.load_method(name) is cls
     assert dataclasses.is_dataclass(cls.Config)
+    docs = registry.field_docs(cls.Config)
+    assert [f.name for f in dataclasses.fields(cls.Config) if not docs.get(f.name)] == []
     cfg = method_config(cls, {"adapt_epochs": "20"})
     a = cfg.adaptation()
     assert (a.epochs, a.lr, a.weight_decay, a.milestones, a.gamma, a.batch_size) == (20, 1e-3, 1e-5, (0.5, 0.75), 0.5, 256)

@@ -109,7 +109,7 @@ def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
         manifest = store.manifest(unit)
         complete = manifest is not None and (
             TRAJECTORIES in manifest.get("files", {}) and store.has(unit, TRAJECTORIES)
-            if isinstance(store, ImportedStore) else unit_complete(store, unit))
+            if isinstance(store, ImportedStore) else unit_complete(store, unit, verify=False))
     except DataError:
         return "corrupt", [unit.key, "corrupt", "manifest.json is not valid JSON", "-", "-", "-", "-", "-"]
     progress = read_progress(store, unit)
@@ -194,7 +194,8 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
 
     return/1k and dist/1k are the evaluation's mean return and forward distance per block, scaled to
     1000 steps (the official protocol's block; tiny evaluates 50-step blocks). traj return is the mean
-    return of the stored trajectories (per trajectory; unknown for imported data).
+    return of the stored trajectories (per trajectory; unknown for imported data). Status does not
+    hash the files (``fsbench data verify`` does), so it stays quick on the full imujoco suite.
     """
     from tabulate import tabulate
 

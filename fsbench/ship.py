@@ -1,0 +1,81 @@
+"""Shipping a built suite inside the package: what maintainers run to commit ``fsbench/shipped/<suite>``.
+
+The shipped copy holds, per unit, the manifest, the actor weights (``policy.safetensors``), the
+variant XML and a *slim* SB3 zip: the same policy and critics, with the Adam moments zeroed so the
+file compresses (``SAC.load`` works and predicts the same actions; continuing training restarts the
+optimizer moments). Trajectories are not shipped (about 6-9 MB per variant); the manifest keeps their
+sha256 and the runner regenerates them deterministically from the shipped policy on first use,
+caching them in the data home and checking them against that sha256.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import zipfile
+from pathlib import Path
+from typing import Any
+
+from fsbench.errors import FsbenchError
+from fsbench.paths import shipped_dir
+from fsbench.store import MANIFEST, POLICY, POLICY_SB3, VARIANT_XML, Store, atomic_write, atomic_write_json
+from fsbench.suite import Suite
+
+SHIPPED_FILES = (POLICY, POLICY_SB3, VARIANT_XML)
+
+
+def slim_sb3_zip(data: bytes) -> bytes:
+    """The SB3 zip with every optimizer state tensor zeroed (and deflate-compressed)."""
+    import torch
+
+    src = zipfile.ZipFile(io.BytesIO(data))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=9) as dst:
+        for info in src.infolist():
+            content = src.read(info.filename)
+            if info.filename.endswith("optimizer.pth"):
+                state = torch.load(io.BytesIO(content), map_location="cpu", weights_only=True)
+                for per_param in state.get("state", {}).values():
+                    for k, v in per_param.items():
+                        if torch.is_tensor(v) and k != "step":
+                            v.zero_()
+                buf = io.BytesIO()
+                torch.save(state, buf)
+                content = buf.getvalue()
+            dst.writestr(info.filename, content)
+    return out.getvalue()
+
+
+def ship(suite: Suite, store: Store | None = None, dest: Path | None = None) -> dict[str, Any]:
+    """Copy every complete unit of ``suite`` from ``store`` into ``dest`` (default the package's
+    ``shipped/<suite>``); returns {unit: bytes shipped}. Incomplete units are left out."""
+    from fsbench.builder import unit_complete
+
+    store = store or Store(suite)
+    dest = dest or shipped_dir() / suite.name
+    if dest.resolve() == store.root.resolve():
+        raise FsbenchError("ship copies from a build root into the package; they are the same directory")
+    shipped: dict[str, Any] = {}
+    for unit in suite.units():
+        if not unit_complete(store, unit):
+            continue
+        manifest = json.loads(json.dumps(store.manifest(unit)))
+        out = dest / unit.key
+        total = 0
+        for name in SHIPPED_FILES:
+            if name not in manifest["files"]:
+                continue
+            data = store.verified_path(unit, name).read_bytes()
+            if name == POLICY_SB3:
+                manifest.setdefault("shipped", {})["policy_sb3_full_sha256"] = manifest["files"][name]["sha256"]
+                data = slim_sb3_zip(data)
+                manifest["files"][name] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
+            atomic_write(out / name, data)
+            total += len(data)
+        manifest.setdefault("shipped", {})["note"] = (
+            "trajectories.npz is not shipped: it is regenerated from policy.safetensors on first use and "
+            "checked against files['trajectories.npz']; policy_sb3.zip has its Adam moments zeroed")
+        atomic_write_json(out / MANIFEST, manifest)
+        shipped[unit.key] = total
+    return shipped
