@@ -291,7 +291,7 @@ def _convert_policy(path: Path, env: str, unit: Unit) -> tuple[bytes, bytes]:
         # learning-rate schedules of other SB3 versions may not unpickle; the actor does not need them
         model = SAC.load(path, device="cpu", custom_objects={"learning_rate": 0.0, "lr_schedule": lambda _: 0.0})
         net = from_sb3_actor(model.policy.actor)
-    except Exception as exc:  # noqa: BLE001 - any failure to load means the file is unusable here
+    except Exception as exc:
         raise DataError(f"cannot load {path.name} as an SB3 SAC model ({type(exc).__name__}: {exc}); pass "
                         f"--skip-bad-policies to import the trajectories without it", path) from exc
     if (net.obs_dim, net.act_dim) != DIMS[env]:
@@ -324,7 +324,6 @@ def import_imujoco(src: str | Path, suite_name: str = DEFAULT_SUITE, root: str |
     """
     from fsbench.builder import package_versions
     from fsbench.store import sha256_file
-
     from fsbench.suite import suite_names
 
     if suite_name in suite_names():

@@ -67,6 +67,10 @@ class RunConfig:
     """Per-method overrides ``{method: {key: value}}`` (``--method-config [METHOD.]KEY=VALUE``)."""
     store_root: str | None = None
     command: str = ""
+    pretrain_cache: Path | None = None
+    """Directory of the pretrained-method cache (default ``<data home>/pretrained/<suite>``). The cache key
+    names the method, its config hash and the data, not the method's code: the regression gate
+    (:mod:`fsbench.gate`) passes a fresh directory so an edited ``pretrain`` is never masked by a cache."""
 
 
 # ------------------------------------------------------------------------------------------ planning
@@ -172,9 +176,17 @@ def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, ove
     method, _, _ = instantiate(job.method, overrides)
     cache_dir = Path(cache_path).with_suffix(".d")
     cache_dir.mkdir(parents=True, exist_ok=True)
-    method.pretrain(_pretrain_context(store, job, device, cache_dir))
+    pretrain_method(method, job, store, device, cache_dir)
     atomic_write(Path(cache_path), pickle.dumps(method))
     return cache_path
+
+
+def pretrain_method(method: Any, job: PretrainJob, store: Store, device: str, cache_dir: Path) -> Any:
+    """Pretrain a method *instance* for ``job`` exactly as the runner does (the context it gets, the
+    data it may see); returns ``method``. :func:`pretrain_task` is this for a registered method name;
+    the pytest plugin calls it for method classes that are not registered."""
+    method.pretrain(_pretrain_context(store, job, device, cache_dir))
+    return method
 
 
 def _check_actions(a: Any, n: int, act_dim: int) -> np.ndarray:
@@ -357,7 +369,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
         raise FsbenchError(f"unknown backend {config.backend!r}: choose local or ray")
 
     # 1. pretraining (cached)
-    cache_root = data_home() / "pretrained" / suite.name
+    cache_root = Path(config.pretrain_cache) if config.pretrain_cache is not None else data_home() / "pretrained" / suite.name
     pending_jobs = sorted({w[0] for w in work}, key=lambda j: (j.method, j.env, str(j.fold), j.seed))
     cache_of = {j: str(cache_root / j.method / f"{j.cache_name(dataset_hash, config.device)}.pkl") for j in pending_jobs}
     to_pretrain = [j for j in pending_jobs if not Path(cache_of[j]).exists()]
@@ -463,6 +475,7 @@ __all__ = [
     "evaluate_task",
     "git_commit",
     "plan",
+    "pretrain_method",
     "pretrain_task",
     "run",
 ]

@@ -201,10 +201,14 @@ class Store:
         return problems
 
     def dataset_hash(self, units: list[Unit] | None = None) -> str:
-        """One hash over the checksums of every unit's files: what results are tied to."""
+        """One hash over the checksums of the files the benchmark reads (actor weights, trajectories,
+        variant XML): what results are tied to. The SB3 zip is left out: SB3 writes wall-clock times
+        into it, so two builds of identical policies never share its checksum."""
         h = hashlib.sha256(self.suite.name.encode())
         for unit in units or self.suite.units():
             m = self.manifest(unit) or {}
             for name, entry in sorted(m.get("files", {}).items()):
+                if name == POLICY_SB3:
+                    continue
                 h.update(f"{unit.key}/{name}:{entry['sha256']}".encode())
         return h.hexdigest()

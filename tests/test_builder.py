@@ -40,7 +40,7 @@ KILL_SUITE = Suite(name="killtest", description="kill and resume", envs=("Hopper
 
 def kill_suite() -> Suite:
     ns: dict = {}
-    exec(KILL_SUITE_CODE, ns)
+    exec(KILL_SUITE_CODE, ns)  # noqa: S102 - our own constant, shared verbatim with the killed subprocess
     return ns["KILL_SUITE"]
 
 
@@ -173,7 +173,8 @@ def test_killed_build_resumes_from_its_checkpoint(tmp_path: Path, monkeypatch: p
     ckpt = checkpoint_steps(store, unit)
     assert 200 <= ckpt < 1000 and ckpt % 200 == 0
     assert store.manifest(unit) is None and not unit_complete(store, unit)
-    assert read_progress(store, unit)["stage"] == "sac"
+    progress = read_progress(store, unit)  # None if the kill landed between the checkpoint and its report
+    assert progress is None or progress["stage"] == "sac"
 
     monkeypatch.setattr(builder, "get_suite", lambda name: suite)
     result = build_unit("killtest", "Hopper/base", str(root))

@@ -21,6 +21,7 @@ _COMMANDS = {
     "methods": "fsbench.cli.methods:methods",
     "run": "fsbench.cli.run:run",
     "leaderboard": "fsbench.cli.leaderboard:leaderboard",
+    "gate": "fsbench.cli.gate:gate",
 }
 
 
@@ -51,7 +52,9 @@ def cli() -> None:
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: run the CLI, turning fsbench errors into one-line messages."""
     try:
-        cli.main(args=argv, standalone_mode=False)
+        code = cli.main(args=argv, standalone_mode=False)
+        if isinstance(code, int) and code:  # ctx.exit(n) returns n when standalone_mode is off
+            sys.exit(code)
     except click.exceptions.Abort:
         click.echo("Aborted.", err=True)
         sys.exit(130)

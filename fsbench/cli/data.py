@@ -201,7 +201,8 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
 
     suite = resolve_suite(suite_name, root)
     store = open_store(suite, root)
-    rows, counts = [], {}
+    rows: list[list[str]] = []
+    counts: dict[str, int] = {}
     for unit in suite.units():
         state, row = unit_row(store, unit)
         counts[state] = counts.get(state, 0) + 1

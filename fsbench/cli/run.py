@@ -11,6 +11,18 @@ import click
 from fsbench.errors import FsbenchError
 
 
+MAX_FAILURES_SHOWN = 20
+"""Failed cells named one per line at the end of ``fsbench run`` (the rest are counted)."""
+
+
+def leaderboard_path(results: Path) -> Path:
+    """Where ``fsbench run`` writes the leaderboard: next to the results store, suffix ``.md``
+    (``results/mini.sqlite`` -> ``results/mini.md``). A store that itself ends in ``.md`` gets
+    ``.md`` appended instead, so the leaderboard never overwrites the results."""
+    out = results.with_suffix(".md")
+    return out if out != results else results.with_name(results.name + ".md")
+
+
 def _csv(value: str | None) -> tuple[str, ...] | None:
     if value is None:
         return None
@@ -97,16 +109,21 @@ def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | 
         cells = store.cells(suite=suite)
     cells = [c for c in cells if c.key.method in names]
     table = render_markdown(cells, title=f"fsbench {suite}: query loss (MSE), mean ± std over variants and seeds (cells)")
-    out = config.results.with_suffix(".md")
+    out = leaderboard_path(config.results)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(table)
     click.echo(table)
     click.echo(f"{summary['ok']} cells ok, {summary['error']} failed, {summary['skipped']} already done; "
                f"{summary['wall_time_s']:.0f} s. Results: {config.results}; leaderboard: {out}")
     if summary["error"]:
+        # Only this run's failures: error cells an earlier run left for other shots or seeds are not news.
+        run_ids = set(summary["run_ids"].values())
         with ResultsStore(config.results) as store:
-            errors = [c for c in store.cells(suite=suite, status="error") if c.key.method in names]
-        for c in errors[:5]:
+            errors = [c for c in store.cells(suite=suite, status="error") if c.run_id in run_ids]
+        for c in errors[:MAX_FAILURES_SHOWN]:
             first = (c.error or "").strip().splitlines()[-1:] or [""]
             click.echo(f"  failed: {c.key.method} {c.key.env}/{c.key.variant} {c.key.shots}-shot seed {c.key.seed}: {first[0]}", err=True)
+        if len(errors) > MAX_FAILURES_SHOWN:
+            click.echo(f"  ... and {len(errors) - MAX_FAILURES_SHOWN} more failed cells (status 'error' in {config.results})",
+                       err=True)
         sys.exit(1)
