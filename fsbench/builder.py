@@ -184,7 +184,7 @@ def canonical_safetensors(data: bytes) -> bytes:
     return len(text).to_bytes(8, "little") + text + data[8 + n:]
 
 
-def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[str, Any]:
+def build_unit(suite_name: str, unit_key: str, root: str | None = None, shipped_root: str | None = None) -> dict[str, Any]:
     """Build (or finish building) one unit; returns ``{"manifest": ..., "files": {name: bytes}}``.
 
     Runs in a worker process (local pool or Ray). Each stage whose artifact exists and matches its
@@ -197,7 +197,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
     torch.set_num_threads(1)
     suite = get_suite(suite_name)
     unit = suite.unit(unit_key)
-    store = Store(suite, root)
+    store = Store(suite, root, shipped_root)
     try:
         manifest = store.manifest(unit) or {}
     except DataError:  # unreadable manifest: its checksums are lost, so nothing on disk can be trusted
@@ -249,10 +249,22 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None) -> dict[
         if not _intact(store, unit, manifest, TRAJECTORIES):
             _write_progress(store, unit, "rollouts", 0, suite.rollouts.trajectories)
             traj, stats = rollout(make, act, suite.rollouts.trajectories, suite.rollouts.steps, rollout_seed(suite, unit))
+            reference = manifest.get("files", {}).get(TRAJECTORIES, {}).get("sha256")
             store.put_file(unit, TRAJECTORIES, traj.to_bytes(), manifest)  # type: ignore[union-attr]
             manifest["rollouts"] = {**stats.to_dict(), "trajectories": suite.rollouts.trajectories,
                                     "steps": suite.rollouts.steps, "deterministic": suite.rollouts.deterministic,
                                     "seed": rollout_seed(suite, unit)}
+            if reference is not None:
+                # Regenerating the rollouts of a shipped policy: say whether this machine reproduced the
+                # maintainers' bytes (floating point can differ across CPUs; the data stays valid).
+                same = reference == manifest["files"][TRAJECTORIES]["sha256"]
+                manifest["rollouts"]["regenerated"] = {"reference_sha256": reference, "matches_reference": same}
+                if not same:
+                    import warnings
+
+                    warnings.warn(f"regenerated trajectories of {unit.key} differ bitwise from the reference build "
+                                  "(floating point differs across machines); results record this dataset's hash",
+                                  stacklevel=1)
             store.write_manifest(unit, manifest)
     _write_progress(store, unit, "done", 1, 1)
     for ckpt in store.work_dir(unit).glob("ckpt-*"):  # the policy is final: checkpoints are dead weight
@@ -286,10 +298,10 @@ def adopt(store: Store, result: dict[str, Any]) -> None:
     unit = store.suite.unit(result["unit"])
     manifest = result["manifest"]
     for name, data in result["files"].items():
-        path = store.unit_dir(unit) / name
         entry = manifest["files"][name]
-        if not path.exists() or sha256_file(path) != entry["sha256"]:  # a same-size corrupt file too
-            atomic_write(path, data)
+        seen = store.file_path(unit, name)  # may be the shipped copy: nothing to write then
+        if seen is None or sha256_file(seen) != entry["sha256"]:  # a same-size corrupt file too
+            atomic_write(store.unit_dir(unit) / name, data)
     try:
         current = store.manifest(unit)
     except DataError:
@@ -330,23 +342,25 @@ def unit_complete(store: Store, unit: Unit, verify: bool = True) -> bool:
 
 
 def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str | None = None,
-          root: str | Path | None = None, address: str | None = None, progress: bool = True) -> BuildReport:
-    """Build every missing artifact of ``suite`` (or of ``--only`` units); finished ones are reused."""
-    store = Store(suite, root)
-    units = suite.select(only)
+          root: str | Path | None = None, address: str | None = None, progress: bool = True,
+          units: list[Unit] | None = None, shipped_root: str | Path | None = None) -> BuildReport:
+    """Build every missing artifact of ``suite`` (or of ``--only`` / ``units``); finished ones are reused."""
+    store = Store(suite, root, shipped_root)
+    units = units if units is not None else suite.select(only)
     todo = [u for u in units if not unit_complete(store, u)]
     skipped = [u.key for u in units if u not in todo]
     t0 = time.time()
     root_arg = str(store.root)
+    shipped_arg = None if shipped_root is None else str(shipped_root)
     if backend == "local":
         from fsbench.backends import run_local
 
-        results, failed = run_local(build_unit, [(suite.name, u.key, root_arg) for u in todo], workers,
+        results, failed = run_local(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo], workers,
                                     _poller(store, todo, progress))
     elif backend == "ray":
         from fsbench.backends import run_ray
 
-        results, failed = run_ray(build_unit, [(suite.name, u.key, root_arg) for u in todo], workers, address,
+        results, failed = run_ray(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo], workers, address,
                                   _poller(store, todo, progress))
     else:
         raise FsbenchError(f"unknown backend {backend!r}: choose local or ray")

@@ -295,10 +295,15 @@ def ensure_data(store: Store, units: list[Unit], workers: int, progress: bool) -
                         f"fsbench data build --suite {store.suite.name}" + (f" --only {missing[0].key}" if len(missing) == 1 else ""))
     units = [u for u in units if not u.is_base]  # base units: only the policy is used
     todo = [u for u in units if not store.has(u, TRAJECTORIES)]
-    for u in todo:
+    if todo:
         if progress:
-            print(f"generating the rollouts of {u.key} from its policy (cached in {store.root})", file=sys.stderr)
-        build(store.suite, only=u.key, root=store.root, workers=1, progress=progress)
+            print(f"generating the rollouts of {len(todo)} variants from their policies (once; cached in {store.root})",
+                  file=sys.stderr)
+        report = build(store.suite, units=todo, root=store.root, workers=workers, progress=progress)
+        if report.failed:
+            key, err = next(iter(report.failed.items()))
+            raise DataError(f"could not generate the rollouts of {key}: {err}", store.root,
+                            f"fsbench data build --suite {store.suite.name} --only {key}")
     for u in units:
         store.verified_path(u, TRAJECTORIES)
 

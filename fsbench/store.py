@@ -83,11 +83,11 @@ class Store:
     cache can hold the regenerated trajectories of a suite whose policies ship with fsbench.
     """
 
-    def __init__(self, suite: Suite, root: str | Path | None = None):
+    def __init__(self, suite: Suite, root: str | Path | None = None, shipped_root: str | Path | None = None):
         self.suite = suite
         self.root = Path(root) if root is not None else data_home() / "suites" / suite.name
         self.read_roots = [self.root]
-        shipped = shipped_dir() / suite.name
+        shipped = Path(shipped_root) if shipped_root is not None else shipped_dir() / suite.name
         if shipped.is_dir() and shipped.resolve() != self.root.resolve():
             self.read_roots.append(shipped)
 

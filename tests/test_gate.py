@@ -253,8 +253,8 @@ def test_manifest_hash_mismatch_alone_fails_in_manifest_mode(recorded: Reference
     fingerprint = data_fingerprint(small_profile, str(built_tiny.root))
     other = dataclasses.replace(recorded, manifest_hash="0" * 64)
     cells = [  # the reference's own numbers: only the data check can fail
-        _cell(m, k, s, recorded.scores[f"{m}/Hopper/{k}"]["seed_means"][s]) for m in small_profile.methods
-        for k in small_profile.shots for s in range(small_profile.seeds)
+        _cell(m, k, s, recorded.scores[f"{m}/Hopper/{k}"]["seed_means"][s], variant=v) for m in small_profile.methods
+        for k in small_profile.shots for s in range(small_profile.seeds) for v in SMALL_VARIANTS
     ]
     assert compare(cells, other, fingerprint=fingerprint, hash_check="content").passed
     report = compare(cells, other, fingerprint=fingerprint, hash_check="manifest")

@@ -98,7 +98,7 @@ def cli_subprocess(args: list[str], cwd: Path, env: dict[str, str] | None = None
                    timeout: float = 240) -> subprocess.CompletedProcess[str]:
     """``fsbench ARGS`` in a fresh interpreter (``env`` on top of this process's environment)."""
     return subprocess.run([sys.executable, "-c", CLI, *args], cwd=cwd, env={**os.environ, **(env or {})},
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, check=False)
 
 
 def plugin_pythonpath(*dirs: Path | str) -> str:
@@ -399,7 +399,7 @@ def test_leaderboard_renders_the_store(reference: Path, capsys: pytest.CaptureFi
         assert r["std"] == pytest.approx(values.std(), rel=1e-9, abs=1e-15)
     code, md, _ = cli(capsys, "leaderboard", "--results", str(reference))
     assert code == 0 and "## Hopper" in md and "## Overall" in md
-    for k, values in by_shots.items():
+    for values in by_shots.values():
         assert format_entry(float(np.mean(values)), float(np.std(values)), len(values)) in md
     with ResultsStore(reference, create=False) as store:
         assert any(r.command in md for r in store.runs() if r.command)

@@ -71,7 +71,7 @@ def test_supports_are_deterministic() -> None:
 def test_supports_nested_across_shots() -> None:
     for seed in (0, 1, 2):
         previous: set[int] = set()
-        for k in range(0, N):
+        for k in range(N):
             current = set(support_indices(task(k, seed), N))
             assert previous <= current and len(current) == k
             previous = current

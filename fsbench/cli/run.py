@@ -10,7 +10,6 @@ import click
 
 from fsbench.errors import FsbenchError
 
-
 MAX_FAILURES_SHOWN = 20
 """Failed cells named one per line at the end of ``fsbench run`` (the rest are counted)."""
 
@@ -37,6 +36,8 @@ def _shots(value: str) -> tuple[int, ...]:
         raise click.BadParameter(f"expected comma-separated integers, got {value!r}") from exc
     if not shots:
         raise click.BadParameter("give at least one number of shots")
+    if shots[0] < 0:
+        raise click.BadParameter(f"numbers of shots must be 0 or more, got {shots[0]}")
     return shots
 
 
@@ -47,9 +48,11 @@ def _method_config(items: tuple[str, ...], methods: tuple[str, ...]) -> dict[str
         key, sep, value = item.partition("=")
         if not sep:
             raise click.BadParameter(f"expected KEY=VALUE or METHOD.KEY=VALUE, got {item!r}")
-        target, dot, field = key.partition(".")
+        target, dot, field = key.strip().partition(".")
         names = (target,) if dot else methods
-        field = field if dot else key
+        field = field if dot else target
+        if not field or (dot and not target):
+            raise click.BadParameter(f"expected KEY=VALUE or METHOD.KEY=VALUE, got {item!r}")
         for name in names:
             if name not in methods:
                 raise click.BadParameter(f"--method-config {item!r} names method {name!r}, which is not in --method")
