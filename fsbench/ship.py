@@ -68,7 +68,7 @@ def ship(suite: Suite, store: Store | None = None, dest: Path | None = None) -> 
                 continue
             data = store.verified_path(unit, name).read_bytes()
             if name == POLICY_SB3:
-                manifest.setdefault("shipped", {})["policy_sb3_full_sha256"] = manifest["files"][name]["sha256"]
+                manifest.setdefault("shipped", {}).setdefault("policy_sb3_full_sha256", manifest["files"][name]["sha256"])
                 data = slim_sb3_zip(data)
                 manifest["files"][name] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
             atomic_write(out / name, data)

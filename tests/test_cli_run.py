@@ -31,7 +31,8 @@ def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
 
 
 @pytest.mark.parametrize(("text", "shots"), [
-    ("1,10", (1, 10)), ("10,1", (1, 10)), ("0", (0,)), (" 0, 1 ,1,25,", (0, 1, 25)), ("0,1,10,25,50", (0, 1, 10, 25, 50)),
+    ("1,10", (1, 10)), ("10,1", (1, 10)), ("0", (0,)), (" 0, 1 ,1,25,", (0, 1, 25)),
+    ("0,1,10,25,50", (0, 1, 10, 25, 50)),
 ])
 def test_shots_parsed_sorted_and_deduplicated(text: str, shots: tuple[int, ...]) -> None:
     assert _shots(text) == shots
@@ -91,7 +92,8 @@ def empty_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     (["--seeds", "0"], "--seeds"),
     (["--method-config", "adapt_epochs"], "expected KEY=VALUE or METHOD.KEY=VALUE, got 'adapt_epochs'"),
     (["--method-config", "scratch.adapt_lr=1"], "names method 'scratch', which is not in --method"),
-    (["--method-config", "adapt_epochs=many"], "invalid value 'many' for config key 'adapt_epochs' of method 'finetune'"),
+    (["--method-config", "adapt_epochs=many"],
+     "invalid value 'many' for config key 'adapt_epochs' of method 'finetune'"),
     (["--method-config", "adapt_epoch=3"], "Did you mean 'adapt_epochs'"),
     (["--backend", "spark"], "'spark' is not one of 'local', 'ray'"),
 ])
@@ -117,7 +119,8 @@ def test_cuda_without_a_gpu_is_an_error(empty_home: Path, capsys: pytest.Capture
 # ------------------------------------------------------------------------------------------ a real run
 
 
-def _run(capsys: pytest.CaptureFixture[str], root: Path, results: Path, methods: str, *extra: str) -> tuple[int, str, str]:
+def _run(capsys: pytest.CaptureFixture[str], root: Path, results: Path, methods: str,
+         *extra: str) -> tuple[int, str, str]:
     return cli(capsys, "run", "--method", methods, "--suite", "tiny", "--shots", "1,0", "--seeds", "1", "--variants",
                VARIANT, "--workers", "1", "--results", str(results), "--root", str(root), *extra)
 

@@ -1,6 +1,9 @@
 """The pytest plugin, tested the way a method author uses it: inner pytest sessions run by ``pytester``.
 
 Every inner session reads the session's built ``tiny`` (``--fsbench-root``), so no test builds data.
+torch and the reference methods are imported here, before any in-process inner session: ``pytester``
+drops the modules an inner run imported when it ends, and torch's C extension cannot be imported a
+second time in one process.
 """
 
 from __future__ import annotations
@@ -8,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
+import fsbench_methods  # noqa: F401
 import pytest
+import torch  # noqa: F401
 
 from fsbench.pytest_plugin import task_params
 

@@ -177,7 +177,8 @@ def test_pretraining_never_sees_the_held_out_fold(spy_run: SpyRun, built_tiny: A
         assert not seen & set().union(*(hashes[k] for k in held_out)), "pretraining saw held-out trajectories"
         for t in r["training"]:
             assert set(t["obs_sha"]) == hashes[t["key"]]  # the real data of the training variant
-        leaky = [a for a in r["ctx_attrs"] if any(w in a for w in ("variant", "query", "target", "path", "store", "test"))]
+        words = ("variant", "query", "target", "path", "store", "test")
+        leaky = [a for a in r["ctx_attrs"] if any(w in a for w in words)]
         assert not leaky, f"PretrainContext exposes {leaky}"
 
 
@@ -210,7 +211,8 @@ def test_support_reveals_nothing_about_the_task(spy_run: SpyRun, built_tiny: Any
         b"Hopper", b"tiny", str(built_tiny.root).encode(), str(spy_run.home).encode(), b"npz", b"safetensors"]
     for r in records:
         assert r["fields"] == ["action_space", "observation_space", "seed", "trajectories"]
-        assert set(r["attrs"]) <= {"trajectories", "observation_space", "action_space", "seed", "shots", "obs", "actions"}
+        assert set(r["attrs"]) <= {"trajectories", "observation_space", "action_space", "seed", "shots", "obs",
+                                   "actions"}
         assert r["trajectory_fields"] == sorted(["obs", "actions", "rewards", "terminated", "truncated", "reset_seeds"])
         blob = (spy_run.spy_dir / r["pickle"]).read_bytes()
         found = [f for f in forbidden if f in blob]
@@ -259,7 +261,8 @@ def test_plugin_from_outside_the_repo_end_to_end(built_tiny: Any, tmp_path: Path
     shutil.copytree(PLUGINS / "example", site, ignore=shutil.ignore_patterns("__pycache__"))
     results = tmp_path / "out" / "ext.sqlite"
     env = {"PYTHONPATH": plugin_pythonpath(site), "FSBENCH_HOME": str(tmp_path / "home")}
-    proc = cli_subprocess(run_args(built_tiny.root, results, "example", ("jointdec-50-thighjoint",), (0, 1)), tmp_path, env)
+    args = run_args(built_tiny.root, results, "example", ("jointdec-50-thighjoint",), (0, 1))
+    proc = cli_subprocess(args, tmp_path, env)
     assert proc.returncode == 0, proc.stderr
     assert "2 cells ok, 0 failed, 0 already done" in proc.stdout
     assert "| example" in proc.stdout
@@ -281,7 +284,8 @@ def test_failing_cells_are_isolated(built_tiny: Any, tmp_path: Path, capsys: pyt
     assert set(cells) == {(m, k) for m in methods for k in SHOTS}
     expected_errors = {
         ("fail-adapt", 2): "RuntimeError: fail-adapt refuses 2-shot supports",
-        **{("bad-shape", k): f"predict returned shape ({n}, 4), expected ({n}, 3)" for k, n in [(0, 3000), (1, 2950), (2, 2900)]},
+        **{("bad-shape", k): f"predict returned shape ({n}, 4), expected ({n}, 3)"
+           for k, n in [(0, 3000), (1, 2950), (2, 2900)]},
         ("nan-predict", 1): "non-finite values", ("nan-predict", 2): "non-finite values",
         **{("fail-pretrain", k): "pretrain failed: RuntimeError: fail-pretrain cannot pretrain" for k in SHOTS},
     }
@@ -313,6 +317,15 @@ def test_rerun_retries_failed_cells_only(built_tiny: Any, tmp_path: Path, capsys
     assert "failed: fail-adapt Hopper/jointdec-50-thighjoint 2-shot" in err and "massinc" not in err
 
 
+def test_many_failures_are_counted(built_tiny: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from fsbench.cli.run import MAX_FAILURES_SHOWN
+
+    code, out, err = cli(capsys, *run_args(built_tiny.root, tmp_path / "bad.sqlite", "bad-shape", ALL_VARIANTS, SHOTS, 2))
+    assert code == 1 and "0 cells ok, 24 failed, 0 already done" in out
+    assert err.count("failed: bad-shape") == MAX_FAILURES_SHOWN < 24
+    assert f"... and {24 - MAX_FAILURES_SHOWN} more failed cells (status 'error' in {tmp_path / 'bad.sqlite'})" in err
+
+
 # ------------------------------------------------------------------------------------------ resume
 
 
@@ -332,12 +345,16 @@ def test_killed_run_resumes_without_losing_or_duplicating_cells(built_tiny: Any,
     expected = grid(("spy",), ALL_VARIANTS, SHOTS, 2)
     env = {"PYTHONPATH": plugin_pythonpath(PLUGINS / "spy"), "FSBENCH_HOME": str(tmp_path / "home"),
            "FSBENCH_SPY_DIR": str(tmp_path / "spy")}
-    proc = subprocess.Popen([sys.executable, "-c", CLI, *args], cwd=tmp_path, env={**os.environ, **env, "FSBENCH_SPY_SLEEP": "0.5"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    log = tmp_path / "killed.log"  # a file, not a pipe: an unread pipe could fill and stall the run
+    with log.open("w") as fh:
+        proc = subprocess.Popen([sys.executable, "-c", CLI, *args], cwd=tmp_path,
+                                env={**os.environ, **env, "FSBENCH_SPY_SLEEP": "0.5"}, stdout=fh, stderr=fh,
+                                start_new_session=True)
     try:
         deadline = time.monotonic() + 180
         while _ok_cells(results) < 3:
-            assert proc.poll() is None, f"the run ended before it could be killed: {proc.stderr.read() if proc.stderr else ''}"
+            if proc.poll() is not None:
+                pytest.fail(f"the run ended before it could be killed: {log.read_text()[-3000:]}")
             assert time.monotonic() < deadline, "no cell finished in time"
             time.sleep(0.05)
         os.killpg(proc.pid, signal.SIGKILL)

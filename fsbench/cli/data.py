@@ -274,3 +274,23 @@ def export_cmd(suite_name: str, fmt: str, root: Path | None, out: Path) -> None:
     click.echo(f"exported {len(report.units)} units ({len(report.policies)} with policies) of {suite.name} to {out}")
     for key, why in report.skipped.items():
         click.echo(f"  skipped {key}: {why}")
+
+
+@data.command("ship")
+@click.option("--suite", "suite_name", required=True, metavar="SUITE")
+@click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
+@click.option("--dest", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where to write (default: the package's fsbench/shipped/<suite>).")
+def ship_cmd(suite_name: str, root: Path | None, dest: Path | None) -> None:
+    """Copy the suite's complete units into the package (maintainers; then commit fsbench/shipped/).
+
+    Ships manifests, actor weights, variant XML and slim SB3 zips; trajectories are regenerated from
+    the shipped policies on first use and checked against the manifest's sha256.
+    """
+    from fsbench.ship import ship
+
+    suite = resolve_suite(suite_name, root)
+    shipped = ship(suite, open_store(suite, root), dest)
+    for key, size in shipped.items():
+        click.echo(f"{key}: {size / 1e6:.2f} MB")
+    click.echo(f"shipped {len(shipped)} of {len(suite.units())} units, {sum(shipped.values()) / 1e6:.1f} MB")

@@ -127,6 +127,6 @@ def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | 
             first = (c.error or "").strip().splitlines()[-1:] or [""]
             click.echo(f"  failed: {c.key.method} {c.key.env}/{c.key.variant} {c.key.shots}-shot seed {c.key.seed}: {first[0]}", err=True)
         if len(errors) > MAX_FAILURES_SHOWN:
-            click.echo(f"  ... and {len(errors) - MAX_FAILURES_SHOWN} more failed cells (status 'error' in {config.results})",
-                       err=True)
+            click.echo(f"  ... and {len(errors) - MAX_FAILURES_SHOWN} more failed cells "
+                       f"(status 'error' in {config.results})", err=True)
         sys.exit(1)
