@@ -17,6 +17,8 @@ from typing import Any
 from fsbench.errors import FsbenchError
 
 Poll = Callable[[set[int]], None] | None
+OnDone = Callable[[int, Any, str | None], None] | None
+"""Called in the driver as each task ends: ``(index, result or None, error text or None)``."""
 
 
 def _describe(exc: BaseException) -> str:
@@ -24,14 +26,26 @@ def _describe(exc: BaseException) -> str:
 
 
 def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1,
-              poll: Poll = None) -> tuple[list[Any], dict[int, str]]:
-    """Run ``fn(*task)`` for every task in a spawned process pool; returns (results, {index: error})."""
+              poll: Poll = None, on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
+    """Run ``fn(*task)`` for every task in a spawned process pool (in this process when
+    ``workers == 1``: no start-up cost, easy debugging); returns (results, {index: error})."""
     import multiprocessing as mp
 
     results: dict[int, Any] = {}
     failed: dict[int, str] = {}
     if not tasks:
         return [], {}
+    if workers <= 1:
+        for i, t in enumerate(tasks):
+            try:
+                results[i] = fn(*t)
+            except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
+                failed[i] = _describe(exc)
+            if on_done:
+                on_done(i, results.get(i), failed.get(i))
+            if poll:
+                poll(set(results) | set(failed))
+        return [results[i] for i in sorted(results)], failed
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as pool:
         futures: dict[Future[Any], int] = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
         pending = set(futures)
@@ -43,13 +57,15 @@ def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers:
                     results[i] = f.result()
                 except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
                     failed[i] = _describe(exc)
+                if on_done:
+                    on_done(i, results.get(i), failed.get(i))
             if poll:
                 poll(set(results) | set(failed))
     return [results[i] for i in sorted(results)], failed
 
 
 def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1, address: str | None = None,
-            poll: Poll = None) -> tuple[list[Any], dict[int, str]]:
+            poll: Poll = None, on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
     """Run ``fn(*task)`` as Ray tasks (one CPU each); same contract as :func:`run_local`."""
     try:
         import ray
@@ -77,6 +93,8 @@ def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: i
                 except Exception as exc:  # noqa: BLE001
                     cause = getattr(exc, "cause", None) or exc
                     failed[i] = _describe(cause)
+                if on_done:
+                    on_done(i, results.get(i), failed.get(i))
             if poll:
                 poll(set(results) | set(failed))
         return [results[i] for i in sorted(results)], failed

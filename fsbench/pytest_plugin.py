@@ -90,6 +90,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "fsbench: runs fsbench tasks through the fsbench_task fixture "
                                        "(deselect with -m 'not fsbench')")
+    reference = config.getoption("fsbench_reference", None)
+    if reference and not Path(reference).is_file():  # fail before any test runs, not after all of them
+        raise pytest.UsageError(f"--fsbench-reference: gate reference not found: {reference} "
+                                "(record one with `fsbench gate record --profile PROFILE --out PATH`)")
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
@@ -398,14 +402,15 @@ def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pyte
         return
     tr = terminalreporter
     if sess.cells:
-        from fsbench.leaderboard import render_markdown
+        from fsbench.leaderboard import GENERATED_NOTE, render_markdown
 
         cells = list(sess.cells.values())
         header = [f"Suite: {sess.suite_name}" + (f" (root {sess.root})" if sess.root else "")]
         if sess.results_path is not None:
             header.append(f"Results store: {sess.results_path}")
         tr.write_sep("=", f"fsbench: {len(cells)} cell(s) run by the fixtures")
-        tr.write_line(render_markdown(cells, title="fsbench: cells run in this pytest session", header_lines=header))
+        text = render_markdown(cells, title="fsbench: cells run in this pytest session", header_lines=header)
+        tr.write_line(text.replace(GENERATED_NOTE + "\n\n", ""))
     if sess.gate_report is not None:
         tr.write_sep("=", "fsbench gate: " + ("PASS" if sess.gate_report.passed else "FAIL"))
         tr.write_line(sess.gate_report.render())

@@ -366,11 +366,11 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
                 work.append((job, vkey, left))
     total_cells = sum(len(w[2]) for w in work)
 
-    def execute(fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None) -> tuple[list[Any], dict[int, str]]:
+    def execute(fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None) -> tuple[list[Any], dict[int, str]]:
         if config.backend == "ray":
-            return run_ray(fn, tasks, config.workers, config.address, poll)
+            return run_ray(fn, tasks, config.workers, config.address, poll, on_done)
         if config.backend == "local":
-            return run_local(fn, tasks, config.workers, poll)
+            return run_local(fn, tasks, config.workers, poll, on_done)
         raise FsbenchError(f"unknown backend {config.backend!r}: choose local or ray")
 
     # 1. pretraining (cached)
@@ -412,29 +412,16 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
             eval_work.append((job, vkey, left))
     bar = _bar(progress, sum(len(w[2]) for w in eval_work), "cells")
     tasks = [(job, vkey, left, suite.name, config.store_root, cache_of[job], config.episodes) for job, vkey, left in eval_work]
-    if config.backend == "local" and config.workers <= 1:
-        for job, vkey, left, *rest in tasks:  # in-process: each task's cells are saved as soon as it ends
-            try:
-                rows = evaluate_task(job, vkey, left, *rest)
-            except Exception as exc:  # noqa: BLE001 - e.g. unpicklable pretrained state
-                rows = _task_error_rows(suite, job, vkey, left, exc)
-            save(rows, job)
-            _update(bar, counts["ok"] + counts["error"] - 0)
-    else:
-        saved: set[int] = set()
-        # run tasks in batches of `workers` so finished cells reach the store while the rest runs
-        batch = max(1, config.workers) * 2
-        for start in range(0, len(tasks), batch):
-            chunk = tasks[start:start + batch]
-            rows_list, failed = execute(evaluate_task, chunk)
-            ok_idx = [i for i in range(len(chunk)) if i not in failed]
-            for i, rows in zip(ok_idx, rows_list, strict=True):
-                save(rows, chunk[i][0])
-                saved.add(start + i)
-            for i, err in failed.items():
-                job, vkey, left = chunk[i][:3]
-                save(_task_error_rows(suite, job, vkey, left, RuntimeError(err)), job)
-            _update(bar, counts["ok"] + counts["error"])
+
+    def on_done(i: int, rows: list[dict[str, Any]] | None, error: str | None) -> None:
+        job, vkey, left = tasks[i][:3]
+        if rows is None:  # the task itself died (e.g. an unpicklable pretrained state)
+            rows = _task_error_rows(suite, job, vkey, left, RuntimeError(error))
+        save(rows, job)  # each task's cells reach the store as soon as it ends
+        if bar is not None:
+            _update(bar, bar.n + len(rows))
+
+    execute(evaluate_task, tasks, on_done=on_done)
     if bar:
         bar.close()
     for rid in run_ids.values():

@@ -1,21 +1,25 @@
 """The pytest plugin, tested the way a method author uses it: inner pytest sessions run by ``pytester``.
 
 Every inner session reads the session's built ``tiny`` (``--fsbench-root``), so no test builds data.
-torch and the reference methods are imported here, before any in-process inner session: ``pytester``
-drops the modules an inner run imported when it ends, and torch's C extension cannot be imported a
-second time in one process.
+Inner sessions that run tasks are subprocesses (``runpytest_subprocess``), and no test that uses
+``pytester`` runs a task in this process: ``pytester`` drops the modules imported during a test when it
+ends, and torch (imported lazily, submodule by submodule, as tasks run) cannot be imported a second
+time in one process. What these tests need in-process is imported here, at collection.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
-import fsbench_methods  # noqa: F401
 import pytest
-import torch  # noqa: F401
 
+from fsbench.errors import UnknownNameError
+from fsbench.gate import Reference, load_profile, record_reference
 from fsbench.pytest_plugin import task_params
+from fsbench.results import ResultsStore
 
 pytest_plugins = ["pytester"]
 
@@ -55,12 +59,9 @@ def tiny_args(built_tiny) -> list[str]:
 
 def test_fixtures_run_tasks_like_the_runner_and_print_the_leaderboard(pytester: pytest.Pytester, tiny_args: list[str],
                                                                       tmp_path: Path) -> None:
-    from fsbench.results import ResultsStore
-    from fsbench.runner import RunConfig, run
-
     pytester.makepyfile(test_author=AUTHOR_TESTS)
     results = tmp_path / "plugin.sqlite"
-    res = pytester.runpytest(*tiny_args, "--fsbench-results", str(results))
+    res = pytester.runpytest_subprocess(*tiny_args, "--fsbench-results", str(results))
     res.assert_outcomes(passed=4)
     out = res.stdout.str()
     assert "fsbench: 4 cell(s) run by the fixtures" in out      # the repeated finetune 1-shot cell counts once
@@ -72,19 +73,22 @@ def test_fixtures_run_tasks_like_the_runner_and_print_the_leaderboard(pytester: 
         runs = store.runs()
     assert set(cells) == {("finetune", 0), ("finetune", 1), ("finetune-class", 1), ("ft-2ep", 1)}
     assert {r.method for r in runs} == {"finetune", "finetune-class", "ft-2ep"} and all(r.finished_at for r in runs)
-    # the same number `fsbench run` records for that cell
-    config = RunConfig(methods=("finetune",), suite="tiny", shots=(1,), seeds=1, variants=(VARIANT,),
-                       results=tmp_path / "runner.sqlite", store_root=tiny_args[-1], workers=1,
-                       pretrain_cache=tmp_path / "cache")
-    run(config, progress=False)
-    with ResultsStore(config.results) as store:
+    # the very number `fsbench run` records for that cell (run in a subprocess, see the module docstring)
+    runner_results = tmp_path / "runner.sqlite"
+    cmd = [sys.executable, "-c", "from fsbench.cli import main; main()", "run", "--method", "finetune", "--suite", "tiny",
+           "--shots", "1", "--seeds", "1", "--variants", VARIANT, "--workers", "1", "--root", tiny_args[-1],
+           "--results", str(runner_results)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    assert done.returncode == 0, done.stderr
+    with ResultsStore(runner_results, create=False) as store:
         (runner_cell,) = store.cells()
+    assert runner_cell.status == "ok", runner_cell.error
     assert runner_cell.query_loss == cells[("finetune", 1)].query_loss
     assert runner_cell.config_hash == cells[("finetune", 1)].config_hash
 
     # the fsbench marker deselects the tests that use the fixtures; then nothing is printed
-    res = pytester.runpytest(*tiny_args, "-m", "not fsbench")
-    res.assert_outcomes(passed=1, deselected=4)
+    res = pytester.runpytest_subprocess(*tiny_args, "-m", "not fsbench")
+    res.assert_outcomes(passed=1, deselected=3)
     assert "fsbench:" not in res.stdout.str()
 
 
@@ -110,7 +114,7 @@ def test_a_failing_method_fails_its_test_with_the_methods_error(pytester: pytest
         def test_protocol(fsbench_task):
             fsbench_task(NotAMethod)
         ''')
-    res = pytester.runpytest(*tiny_args)
+    res = pytester.runpytest_subprocess(*tiny_args)
     res.assert_outcomes(passed=1, failed=2)
     res.stdout.fnmatch_lines(["*fsbench task Exploding Hopper/massinc-200-torsogeom 1-shot seed 0 failed:*",
                               "*RuntimeError: adapt exploded on purpose*",
@@ -119,19 +123,25 @@ def test_a_failing_method_fails_its_test_with_the_methods_error(pytester: pytest
 
 def test_missing_data_names_the_build_command(pytester: pytest.Pytester, tmp_path: Path) -> None:
     pytester.makepyfile(test_nodata="def test_it(fsbench_task):\n    fsbench_task('finetune')\n")
-    res = pytester.runpytest("-p", "no:cacheprovider", "--fsbench-root", str(tmp_path / "empty"))
+    res = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--fsbench-root", str(tmp_path / "empty"))
     res.assert_outcomes(failed=1)
     res.stdout.fnmatch_lines(["*fsbench data build --suite tiny*--fsbench-build*"])
 
 
-def test_gate_reference_checks_the_sessions_cells(pytester: pytest.Pytester, tiny_args: list[str], built_tiny,
-                                                  tmp_path: Path) -> None:
-    from fsbench.gate import load_profile, record_reference
-
+@pytest.fixture(scope="module")
+def plugin_reference(built_tiny, tmp_path_factory: pytest.TempPathFactory) -> Reference:
+    """A gate reference of finetune on one variant, shots 0 and 1, seeds 0 and 1 (recorded before any
+    ``pytester`` snapshot, see the module docstring)."""
     profile = dataclasses.replace(load_profile("ci"), name="plugin", methods=("finetune",), variants=(VARIANT,),
                                   shots=(0, 1), seeds=2)
-    ref = tmp_path / "reference.json"
-    record_reference(profile, ref, store_root=str(built_tiny.root), command="test")
+    out = tmp_path_factory.mktemp("plugin-ref") / "reference.json"
+    return record_reference(profile, out, store_root=str(built_tiny.root), command="test")
+
+
+def test_gate_reference_checks_the_sessions_cells(pytester: pytest.Pytester, tiny_args: list[str],
+                                                  plugin_reference: Reference, tmp_path: Path) -> None:
+    ref = plugin_reference.path
+    assert ref is not None
     pytester.makepyfile(test_gate='''
         import pytest
         from fsbench.pytest_plugin import task_params
@@ -150,19 +160,19 @@ def test_gate_reference_checks_the_sessions_cells(pytester: pytest.Pytester, tin
             fsbench_task(method, variant, shots, seed, name="finetune")
         ''')
     pytester.makeconftest('def pytest_addoption(parser):\n    parser.addoption("--broken", action="store_true")\n')
-    good = pytester.runpytest(*tiny_args, "--fsbench-reference", str(ref))
+    good = pytester.runpytest_subprocess(*tiny_args, "--fsbench-reference", str(ref))
     good.assert_outcomes(passed=4)
     assert good.ret == pytest.ExitCode.OK
     good.stdout.fnmatch_lines(["*fsbench gate: PASS*", "*content hash * matches the reference*",
                                "GATE PASS: 2 reference cell(s) within tolerance*"])
-    bad = pytester.runpytest(*tiny_args, "--fsbench-reference", str(ref), "--broken", "--fsbench-tolerance", "3")
+    bad = pytester.runpytest_subprocess(*tiny_args, "--fsbench-reference", str(ref), "--broken", "--fsbench-tolerance", "3")
     bad.assert_outcomes(passed=4)                   # every test passed, the gate fails the session
     assert bad.ret == pytest.ExitCode.TESTS_FAILED
     bad.stdout.fnmatch_lines(["*fsbench gate: FAIL*", "FAIL finetune Hopper 1-shot: query loss *",
                               "GATE FAIL: 1 of 2 reference cell(s) regressed: finetune Hopper 1-shot*"])
-    missing = pytester.runpytest(*tiny_args, "--fsbench-reference", str(tmp_path / "nope.json"))
-    assert missing.ret == pytest.ExitCode.TESTS_FAILED
-    missing.stdout.fnmatch_lines(["*fsbench gate could not run: gate reference not found*"])
+    missing = pytester.runpytest(*tiny_args, "--fsbench-reference", str(tmp_path / "nope.json"))  # no task runs
+    assert missing.ret == pytest.ExitCode.USAGE_ERROR
+    missing.stderr.fnmatch_lines(["*--fsbench-reference: gate reference not found: *nope.json*"])
 
 
 def test_sessions_that_do_not_use_the_plugin_pay_nothing(pytester: pytest.Pytester) -> None:
@@ -191,8 +201,6 @@ def test_task_params_ids_and_values() -> None:
     assert [p.id for p in params] == ["massinc-200-torsogeom-1shot-seed0", "massinc-200-torsogeom-1shot-seed1",
                                       "massinc-200-torsogeom-10shot-seed0", "massinc-200-torsogeom-10shot-seed1"]
     assert len(task_params()) == 4                   # every tiny variant, 1 shot, seed 0
-    from fsbench.errors import UnknownNameError
-
     with pytest.raises(UnknownNameError, match="variant of suite tiny"):
         task_params(variants=["massinc-999-torsogeom"])
 

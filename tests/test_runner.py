@@ -320,7 +320,8 @@ def test_rerun_retries_failed_cells_only(built_tiny: Any, tmp_path: Path, capsys
 def test_many_failures_are_counted(built_tiny: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from fsbench.cli.run import MAX_FAILURES_SHOWN
 
-    code, out, err = cli(capsys, *run_args(built_tiny.root, tmp_path / "bad.sqlite", "bad-shape", ALL_VARIANTS, SHOTS, 2))
+    args = run_args(built_tiny.root, tmp_path / "bad.sqlite", "bad-shape", ALL_VARIANTS, SHOTS, 2)
+    code, out, err = cli(capsys, *args)
     assert code == 1 and "0 cells ok, 24 failed, 0 already done" in out
     assert err.count("failed: bad-shape") == MAX_FAILURES_SHOWN < 24
     assert f"... and {24 - MAX_FAILURES_SHOWN} more failed cells (status 'error' in {tmp_path / 'bad.sqlite'})" in err
