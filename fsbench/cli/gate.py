@@ -46,8 +46,9 @@ _results = click.option("--results", "results_path", default=None, type=click.Pa
 @click.option("--tolerance", default=DEFAULT_TOLERANCE, show_default=True, type=click.FloatRange(min=0),
               help="k in: fail when mean > reference + k * max(seed std, 0.02 * reference).")
 @click.option("--hash-check", "hash_check", type=click.Choice(HASH_CHECKS), default="content", show_default=True,
-              help="What must match the reference's data: content (policy weights, trajectories, variant XML), "
-                   "manifest (every file, incl. SB3 checkpoints: only the very same build) or off.")
+              help="What must match the reference's data: content (policy weights, trajectories and variant XML "
+                   "of the units the profile uses), manifest (the runner's dataset hash, over every unit of the "
+                   "suite) or off.")
 @_results
 @_root
 @_workers
