@@ -247,8 +247,10 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None, shipped_
                                       "protocol": "blocks of steps, reset when an episode ends, deterministic actions"}
             store.write_manifest(unit, manifest)
         if not _intact(store, unit, manifest, TRAJECTORIES):
-            _write_progress(store, unit, "rollouts", 0, suite.rollouts.trajectories)
-            traj, stats = rollout(make, act, suite.rollouts.trajectories, suite.rollouts.steps, rollout_seed(suite, unit))
+            n, steps = suite.rollouts.trajectories, suite.rollouts.steps
+            _write_progress(store, unit, "rollouts", 0, n * steps)
+            traj, stats = rollout(make, act, n, steps, rollout_seed(suite, unit),
+                                  progress=lambda t: _write_progress(store, unit, "rollouts", t * n, n * steps))
             reference = manifest.get("files", {}).get(TRAJECTORIES, {}).get("sha256")
             store.put_file(unit, TRAJECTORIES, traj.to_bytes(), manifest)  # type: ignore[union-attr]
             manifest["rollouts"] = {**stats.to_dict(), "trajectories": suite.rollouts.trajectories,

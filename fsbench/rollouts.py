@@ -42,7 +42,7 @@ class RolloutStats:
         return {
             "mean_return": self.mean_return, "std_return": float(np.std(self.returns)),
             "mean_forward_distance": self.mean_distance, "mean_episodes": float(np.mean(self.episodes)),
-            "blocks": int(len(self.returns)),
+            "blocks": len(self.returns),
         }
 
 
@@ -51,10 +51,11 @@ def _x(env: gym.Env) -> float:
 
 
 def rollout(make_env: Callable[[], gym.Env], act: ActFn, n: int, steps: int, seed: object,
-            record: bool = True) -> tuple[Trajectories | None, RolloutStats]:
+            record: bool = True, progress: Callable[[int], None] | None = None) -> tuple[Trajectories | None, RolloutStats]:
     """Run ``n`` blocks of ``steps`` steps of ``act``; return the trajectories (if ``record``) and stats.
 
     ``seed`` names the blocks: the reset of episode ``j`` in block ``i`` uses ``derive_seed(seed, i, j)``.
+    ``progress`` is called with the number of lock-step steps done, every 50 steps and at the end.
     """
     envs = [make_env() for _ in range(n)]
     try:
@@ -95,6 +96,8 @@ def rollout(make_env: Callable[[], gym.Env], act: ActFn, n: int, steps: int, see
                     reset_seeds[i, t + 1] = s
                     x_start[i] = _x(env)
                 current[i] = o
+            if progress is not None and ((t + 1) % 50 == 0 or t + 1 == steps):
+                progress(t + 1)
         distance += np.array([_x(e) for e in envs]) - x_start
         stats = RolloutStats(rewards.sum(axis=1), distance, episode + 1)
         traj = Trajectories(obs, actions, rewards, terminated, truncated, reset_seeds) if record else None  # type: ignore[arg-type]

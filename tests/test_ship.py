@@ -54,7 +54,7 @@ def test_rollouts_regenerate_from_shipped_policies_and_match_the_reference(shipp
     unit = suite.unit("Hopper/massinc-200-torsogeom")
     with pytest.raises(DataError, match="trajectories.npz"):
         store.load_trajectories(unit)
-    assert not store.verify([unit]) == []  # missing trajectories are a problem until regenerated
+    assert store.verify([unit]) != []  # missing trajectories are a problem until regenerated
     report = build(suite, units=[unit], root=store.root, progress=False, shipped_root=shipped)
     store = Store(suite, tmp_path / "home", shipped_root=shipped)
     assert report.built == [unit.key]
