@@ -22,7 +22,32 @@ OnDone = Callable[[int, Any, str | None], None] | None
 
 
 def _describe(exc: BaseException) -> str:
+    exc = getattr(exc, "cause", None) or exc  # a Ray task error wraps the task's own exception
     return "".join(traceback.format_exception_only(type(exc), exc)).strip()
+
+
+class _Outcomes:
+    """Results and errors by task index, reported to ``on_done`` as each task ends (both backends)."""
+
+    def __init__(self, on_done: OnDone, poll: Poll):
+        self.results: dict[int, Any] = {}
+        self.failed: dict[int, str] = {}
+        self.on_done, self.poll = on_done, poll
+
+    def settle(self, i: int, get: Callable[[], Any]) -> None:
+        try:
+            self.results[i] = get()
+        except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
+            self.failed[i] = _describe(exc)
+        if self.on_done:
+            self.on_done(i, self.results.get(i), self.failed.get(i))
+
+    def tick(self) -> None:
+        if self.poll:
+            self.poll(set(self.results) | set(self.failed))
+
+    def ordered(self) -> tuple[list[Any], dict[int, str]]:
+        return [self.results[i] for i in sorted(self.results)], self.failed
 
 
 def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1,
@@ -31,37 +56,23 @@ def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers:
     ``workers == 1``: no start-up cost, easy debugging); returns (results, {index: error})."""
     import multiprocessing as mp
 
-    results: dict[int, Any] = {}
-    failed: dict[int, str] = {}
+    out = _Outcomes(on_done, poll)
     if not tasks:
         return [], {}
     if workers <= 1:
         for i, t in enumerate(tasks):
-            try:
-                results[i] = fn(*t)
-            except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
-                failed[i] = _describe(exc)
-            if on_done:
-                on_done(i, results.get(i), failed.get(i))
-            if poll:
-                poll(set(results) | set(failed))
-        return [results[i] for i in sorted(results)], failed
+            out.settle(i, lambda t=t: fn(*t))
+            out.tick()
+        return out.ordered()
     with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as pool:
         futures: dict[Future[Any], int] = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
         pending = set(futures)
         while pending:
             done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
             for f in done:
-                i = futures[f]
-                try:
-                    results[i] = f.result()
-                except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
-                    failed[i] = _describe(exc)
-                if on_done:
-                    on_done(i, results.get(i), failed.get(i))
-            if poll:
-                poll(set(results) | set(failed))
-    return [results[i] for i in sorted(results)], failed
+                out.settle(futures[f], f.result)
+            out.tick()
+    return out.ordered()
 
 
 def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1, address: str | None = None,
@@ -81,23 +92,14 @@ def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: i
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(fn)
         refs = {remote.remote(*t): i for i, t in enumerate(tasks)}
-        results: dict[int, Any] = {}
-        failed: dict[int, str] = {}
+        out = _Outcomes(on_done, poll)
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             for ref in done:
-                i = refs[ref]
-                try:
-                    results[i] = ray.get(ref)
-                except Exception as exc:  # noqa: BLE001
-                    cause = getattr(exc, "cause", None) or exc
-                    failed[i] = _describe(cause)
-                if on_done:
-                    on_done(i, results.get(i), failed.get(i))
-            if poll:
-                poll(set(results) | set(failed))
-        return [results[i] for i in sorted(results)], failed
+                out.settle(refs[ref], lambda ref=ref: ray.get(ref))
+            out.tick()
+        return out.ordered()
     finally:
         if started:
             ray.shutdown()

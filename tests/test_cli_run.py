@@ -7,8 +7,8 @@ from typing import Any
 
 import click
 import pytest
+from cli_helpers import cli
 
-from fsbench.cli import main
 from fsbench.cli.run import _method_config, _shots, leaderboard_path
 from fsbench.leaderboard import format_entry
 from fsbench.results import ResultsStore
@@ -16,15 +16,6 @@ from fsbench.results import ResultsStore
 VARIANT = "massinc-200-torsogeom"
 
 
-def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    """``fsbench ARGS`` in this process: (exit code, stdout, stderr)."""
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 # ------------------------------------------------------------------------------------------ parsing

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 import pytest
+from cli_helpers import cli
 
 from fsbench import registry
-from fsbench.cli import main
 from fsbench.errors import DataError
 from fsbench.leaderboard import format_entry
 from fsbench.results import CellKey, ResultsStore
@@ -83,15 +83,6 @@ def losses(results: Path) -> dict[CellKey, float]:
     return {c.key: c.query_loss for c in cells}  # type: ignore[misc]
 
 
-def cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
-    """``fsbench ARGS`` in this process: (exit code, stdout, stderr)."""
-    try:
-        main(list(args))
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def cli_subprocess(args: list[str], cwd: Path, env: dict[str, str] | None = None,
