@@ -11,7 +11,16 @@ from typing import Any
 
 import gymnasium as gym
 
-from fsbench.variants import ENVS, GYM_BASE_IDS, GYM_NAMESPACE, VariantSpec, all_variants, get_variant, xml_path
+from fsbench.variants import (
+    ENVS,
+    GYM_BASE_IDS,
+    GYM_NAMESPACE,
+    VariantSpec,
+    all_variants,
+    get_variant,
+    quiet_settotalmass,
+    xml_path,
+)
 
 MAX_EPISODE_STEPS = 1000
 """Episode limit of every fsbench env, as in Gymnasium's v5 MuJoCo envs."""
@@ -34,7 +43,8 @@ def make_mujoco_env(env: str, variant: str | None = None, **kwargs: Any) -> gym.
     cls = _env_class(env)
     if variant is not None and variant != "base":
         kwargs.setdefault("xml_file", str(xml_path(get_variant(env, variant))))
-    return cls(**kwargs)
+    with quiet_settotalmass():
+        return cls(**kwargs)
 
 
 def base_gym_id(env: str) -> str:

@@ -291,8 +291,11 @@ def ensure_data(store: Store, units: list[Unit], workers: int, progress: bool) -
     missing = [u for u in units if not store.has(u, POLICY)]
     if missing:
         keys = ", ".join(u.key for u in missing)
-        raise DataError(f"suite {store.suite.name} has no policy for {keys}", store.root,
-                        f"fsbench data build --suite {store.suite.name}" + (f" --only {missing[0].key}" if len(missing) == 1 else ""))
+        name = store.suite.name
+        raise DataError(f"suite {name} has no policy for {keys} ({len(missing)} of the {len(units)} units this run needs; "
+                        f"`fsbench data status --suite {name}` shows what is built, and --envs/--variants restrict a run "
+                        "to it)", None,
+                        f"fsbench data build --suite {name}" + (f" --only {missing[0].key}" if len(missing) == 1 else ""))
     units = [u for u in units if not u.is_base]  # base units: only the policy is used
     todo = [u for u in units if not store.has(u, TRAJECTORIES)]
     if todo:

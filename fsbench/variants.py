@@ -28,6 +28,7 @@ worker can make a variant env without relying on a file another process wrote.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import math
@@ -36,6 +37,7 @@ import re
 import tempfile
 import xml.etree.ElementTree as ET
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -252,10 +254,33 @@ def base_xml(env: str) -> str:
     return path.read_text()
 
 
+@contextlib.contextmanager
+def quiet_settotalmass() -> Iterator[None]:
+    """Drop MuJoCo's deprecation warning for ``settotalmass`` (Gymnasium's own half_cheetah.xml uses it,
+    so every compile of the base HalfCheetah printed it and wrote MUJOCO_LOG.TXT into the working
+    directory); any other MuJoCo warning is still printed to stderr."""
+    import sys
+
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def handler(msg: str) -> None:
+        if "settotalmass" not in msg:
+            sys.stderr.write(f"MuJoCo warning: {msg}\n")
+
+    mujoco.set_mju_user_warning(handler)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def _compile(xml: str) -> Any:
     import mujoco
 
-    return mujoco.MjModel.from_xml_string(xml)
+    with quiet_settotalmass():
+        return mujoco.MjModel.from_xml_string(xml)
 
 
 @functools.cache
