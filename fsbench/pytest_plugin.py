@@ -293,7 +293,7 @@ class FsbenchSession:
         job = next(j for j in plan(suite, plan_config, {r.label: (r.cls, r.config_hash)}) if j.seed == seed)
         units = [Unit(env, None), *(suite.unit(k) for k in (*job.variants, *job.train_variants))]
         self._ensure(units)
-        manifest_hash = self.store.dataset_hash()
+        manifest_hash = self.store.dataset_hash(sorted(units, key=lambda u: u.key))  # as the runner hashes it
         assert self.cache_dir is not None
         cache = self.cache_dir / r.label / f"{job.cache_name(manifest_hash, device)}.pkl"
         threads = torch.get_num_threads()  # the runner's tasks pin torch to one thread; give the rest back

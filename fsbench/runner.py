@@ -334,8 +334,11 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     jobs = plan(suite, config, methods)
     needed = {Unit(j.env, None) for j in jobs}
     needed |= {suite.unit(k) for j in jobs for k in (*j.variants, *j.train_variants)}
-    ensure_data(store, sorted(needed, key=lambda u: u.key), config.workers, progress)
-    dataset_hash = store.dataset_hash()
+    needed_units = sorted(needed, key=lambda u: u.key)
+    ensure_data(store, needed_units, config.workers, progress)
+    # The data this run reads (not the whole suite): a suite that grows, or a run restricted with
+    # --envs/--variants, keeps the hash (and the pretraining cache) of the units it actually uses.
+    dataset_hash = store.dataset_hash(needed_units)
 
     results = ResultsStore(config.results)
     run_ids = {}
