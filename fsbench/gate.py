@@ -95,7 +95,7 @@ import platform
 import subprocess
 import tempfile
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import resources
@@ -506,6 +506,17 @@ def _split_key(key: str) -> tuple[str, str, int]:
     return label, env, int(shots)
 
 
+def _gated_scores(reference: Reference) -> Iterator[tuple[str, str, str, int, float, float]]:
+    """``(key, method, env, shots, mean, std)`` of every per-env reference entry (the gate never gates
+    the pooled "overall" rows: they are sums of the per-env ones)."""
+    for key in sorted(reference.scores):
+        method, env, shots = _split_key(key)
+        if env == OVERALL:
+            continue
+        ref = reference.scores[key]
+        yield key, method, env, shots, float(ref["mean"]), float(ref["std"])
+
+
 def _check_data(reference: Reference, fingerprint: DataFingerprint | None, mode: str) -> tuple[list[str], str]:
     if mode not in HASH_CHECKS:
         raise FsbenchError(f"unknown hash check {mode!r}: choose one of {', '.join(HASH_CHECKS)}")
@@ -591,12 +602,8 @@ def compare(cells: Iterable[CellResult], reference: Reference | Mapping[str, Any
 
     checks: list[CellCheck] = []
     skipped: list[str] = []
-    for key in sorted(reference.scores):
-        method, env, shots = _split_key(key)
-        if env == OVERALL:
-            continue
+    for key, method, env, shots, ref_mean, ref_std in _gated_scores(reference):
         ref = reference.scores[key]
-        ref_mean, ref_std = float(ref["mean"]), float(ref["std"])
         allowed = allowed_increase(ref_mean, ref_std, tolerance, floor)
         base: dict[str, Any] = {"method": method, "env": env, "shots": shots, "reference_mean": ref_mean,
                                 "reference_std": ref_std, "allowed": allowed, "run_method": back.get(method)}
@@ -715,12 +722,8 @@ def thresholds_markdown(reference: Reference, tolerance: float = DEFAULT_TOLERAN
     from tabulate import tabulate  # type: ignore[import-untyped]
 
     rows = []
-    for key in sorted(reference.scores):
-        method, env, shots = _split_key(key)
-        if env == OVERALL:
-            continue
+    for key, method, env, shots, mean, std in _gated_scores(reference):
         ref = reference.scores[key]
-        mean, std = float(ref["mean"]), float(ref["std"])
         rows.append([method, env, shots, ", ".join(_fmt(v) for v in ref.get("seed_means", [])), _fmt(mean), _fmt(std),
                      _fmt(mean + allowed_increase(mean, std, tolerance))])
     table = tabulate(rows, headers=["method", "env", "shots", "seed means", "mean", "seed std", "fails above"],

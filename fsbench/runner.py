@@ -397,7 +397,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     # 2. evaluation, written cell by cell as tasks finish
     counts = {"ok": 0, "error": 0}
 
-    def save(rows: list[dict[str, Any]], job: PretrainJob) -> None:
+    def save(rows: list[dict[str, Any]]) -> None:
         for row in rows:
             key = CellKey(row["method"], suite.name, row["env"], row["fold"], row["variant"], row["shots"], row["seed"])
             results.record(CellResult(
@@ -413,7 +413,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
             now = time.time()
             save([{"method": job.method, "env": job.env, "fold": fold_of(suite, vkey), "variant": vkey.split("/", 1)[1],
                    "shots": k, "seed": job.seed, "status": "error", "error": "pretrain failed: " + pretrain_errors[job],
-                   "started": now, "finished": now} for k in left], job)
+                   "started": now, "finished": now} for k in left])
         else:
             eval_work.append((job, vkey, left))
     bar = _bar(progress, sum(len(w[2]) for w in eval_work), "cells")
@@ -423,7 +423,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
         job, vkey, left = tasks[i][:3]
         if rows is None:  # the task itself died (e.g. an unpicklable pretrained state)
             rows = _task_error_rows(suite, job, vkey, left, RuntimeError(error))
-        save(rows, job)  # each task's cells reach the store as soon as it ends
+        save(rows)  # each task's cells reach the store as soon as it ends
         if bar is not None:
             _update(bar, bar.n + len(rows))
 

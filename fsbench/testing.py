@@ -317,16 +317,22 @@ def check_deepcopy(pretrained: Any, obs: np.ndarray | None = None) -> Any:
     if clone is pretrained or type(clone) is not type(pretrained):
         raise MethodCheckError("deepcopy", f"copy.deepcopy returned {clone!r}, not a new {type(pretrained).__name__}")
     if obs is not None:
-        # Loose conversion: the output's type and shape are check_predict_shapes' business.
-        with global_rng(0):
-            a = np.asarray(_call("deepcopy", "predict", pretrained.predict, obs.copy()))
-        with global_rng(0):
-            b = np.asarray(_call("deepcopy", "predict (on the copy)", clone.predict, obs.copy()))
-        if not _same(a, b):
-            raise MethodCheckError("deepcopy", "a deep copy of the pretrained method predicts differently from the "
-                                               f"original (max |diff| {_max_diff(a, b):.3g}): state lost in "
-                                               "__deepcopy__/__getstate__?")
+        _check_clone_predicts("deepcopy", pretrained, clone, obs, "the copy", "a deep copy of the pretrained method",
+                              "__deepcopy__/__getstate__")
     return clone
+
+
+def _check_clone_predicts(check: str, original: Any, clone: Any, obs: np.ndarray, clone_name: str, what: str,
+                          hooks: str) -> None:
+    """``clone`` predicts exactly what ``original`` does on ``obs`` (same global RNG state for both)."""
+    # Loose conversion: the output's type and shape are check_predict_shapes' business.
+    with global_rng(0):
+        a = np.asarray(_call(check, "predict", original.predict, obs.copy()))
+    with global_rng(0):
+        b = np.asarray(_call(check, f"predict (on {clone_name})", clone.predict, obs.copy()))
+    if not _same(a, b):
+        raise MethodCheckError(check, f"{what} predicts differently from the original "
+                                      f"(max |diff| {_max_diff(a, b):.3g}): state lost in {hooks}?")
 
 
 def check_pickle(pretrained: Any, obs: np.ndarray | None = None) -> None:
@@ -337,13 +343,8 @@ def check_pickle(pretrained: Any, obs: np.ndarray | None = None) -> None:
     data = _call("pickle", "pickle.dumps(pretrained method)", pickle.dumps, pretrained)
     clone = _call("pickle", "pickle.loads", pickle.loads, data)
     if obs is not None:
-        with global_rng(0):
-            a = np.asarray(_call("pickle", "predict", pretrained.predict, obs.copy()))
-        with global_rng(0):
-            b = np.asarray(_call("pickle", "predict (on the unpickled copy)", clone.predict, obs.copy()))
-        if not _same(a, b):
-            raise MethodCheckError("pickle", "the unpickled pretrained method predicts differently from the original "
-                                             f"(max |diff| {_max_diff(a, b):.3g}): state lost in __getstate__?")
+        _check_clone_predicts("pickle", pretrained, clone, obs, "the unpickled copy",
+                              "the unpickled pretrained method", "__getstate__")
 
 
 def check_adapt(pretrained: Any, support: Support) -> Any:
