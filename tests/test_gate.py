@@ -105,13 +105,17 @@ def test_method_map_compares_a_run_against_another_methods_reference() -> None:
 
 
 def test_profiles_parse_and_the_ci_profile_is_the_documented_grid() -> None:
-    ci = load_profile("ci")
-    assert "ci" in gate.available_profiles()
-    assert (ci.suite, ci.methods, ci.shots, ci.seeds, ci.episodes) == ("tiny", ("finetune", "scratch"), (0, 1, 10), 3, 0)
+    ci, tiny = load_profile("ci"), load_profile("tiny")
+    assert {"ci", "tiny"} <= set(gate.available_profiles())
+    assert (ci.suite, ci.methods, ci.shots, ci.seeds, ci.episodes) == ("mini", ("finetune", "scratch"), (0, 1, 10), 3, 0)
+    assert (tiny.suite, tiny.methods, tiny.shots, tiny.seeds, tiny.episodes) == ("tiny", ("finetune", "scratch"), (0, 1, 10), 3, 0)
     from fsbench.suite import get_suite
 
-    assert set(ci.variants or ()) == {v.key for v in get_suite("tiny").variants}  # all 4 tiny variants
-    assert Profile.from_dict(ci.to_dict()) == ci
+    mini = {v.key: v for v in get_suite("mini").variants}
+    assert set(ci.variants or ()) <= set(mini) and ci.envs == ("Hopper",)  # a subset of the mini grid
+    assert {mini[k].category for k in ci.variants or ()} == {"mass", "joint", "friction"}
+    assert set(tiny.variants or ()) == {v.key for v in get_suite("tiny").variants}  # all 4 tiny variants
+    assert Profile.from_dict(ci.to_dict()) == ci and Profile.from_dict(tiny.to_dict()) == tiny
     assert Profile.from_dict({"suite": "tiny", "methods": ["scratch"], "shots": [1], "seeds": [0, 1]}, "x").seeds == 2
     with pytest.raises(FsbenchError, match="unknown key"):
         Profile.from_dict({"suite": "tiny", "methods": ["scratch"], "shots": [1], "seeds": 1, "seed": 3}, "x")
@@ -151,8 +155,8 @@ def test_plain_scores_json_is_a_reference_without_data_check(tmp_path: Path) -> 
 
 @pytest.fixture(scope="module")
 def small_profile() -> Profile:
-    """The CI profile cut down for the tests (16 cells): 2 variants, shots 0 and 1, seeds 0 and 1."""
-    return dataclasses.replace(load_profile("ci"), name="ci-small", variants=SMALL_VARIANTS, shots=(0, 1), seeds=2)
+    """The tiny profile cut down for the tests (16 cells): 2 variants, shots 0 and 1, seeds 0 and 1."""
+    return dataclasses.replace(load_profile("tiny"), name="tiny-small", variants=SMALL_VARIANTS, shots=(0, 1), seeds=2)
 
 
 @pytest.fixture(scope="module")

@@ -132,7 +132,7 @@ def test_missing_data_names_the_build_command(pytester: pytest.Pytester, tmp_pat
 def plugin_reference(built_tiny, tmp_path_factory: pytest.TempPathFactory) -> Reference:
     """A gate reference of finetune on one variant, shots 0 and 1, seeds 0 and 1 (recorded before any
     ``pytester`` snapshot, see the module docstring)."""
-    profile = dataclasses.replace(load_profile("ci"), name="plugin", methods=("finetune",), variants=(VARIANT,),
+    profile = dataclasses.replace(load_profile("tiny"), name="plugin", methods=("finetune",), variants=(VARIANT,),
                                   shots=(0, 1), seeds=2)
     out = tmp_path_factory.mktemp("plugin-ref") / "reference.json"
     return record_reference(profile, out, store_root=str(built_tiny.root), command="test")
