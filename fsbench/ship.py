@@ -26,7 +26,11 @@ SHIPPED_FILES = (POLICY, POLICY_SB3, VARIANT_XML)
 
 
 def slim_sb3_zip(data: bytes) -> bytes:
-    """The SB3 zip with every optimizer state tensor zeroed (and deflate-compressed)."""
+    """The SB3 zip with every optimizer state tensor zeroed (and deflate-compressed).
+
+    Byte-deterministic: each member keeps the source member's name and timestamp (not the time of
+    shipping), so reshipping an unchanged unit rewrites identical bytes and its sha256 stays put.
+    """
     import torch
 
     src = zipfile.ZipFile(io.BytesIO(data))
@@ -43,7 +47,9 @@ def slim_sb3_zip(data: bytes) -> bytes:
                 buf = io.BytesIO()
                 torch.save(state, buf)
                 content = buf.getvalue()
-            dst.writestr(info.filename, content)
+            member = zipfile.ZipInfo(info.filename, date_time=info.date_time)
+            member.external_attr = info.external_attr
+            dst.writestr(member, content, compress_type=zipfile.ZIP_DEFLATED, compresslevel=9)
     return out.getvalue()
 
 

@@ -40,8 +40,10 @@ def test_slim_zip_loads_and_predicts_like_the_full_one(built_tiny: Any, tmp_path
     full = Path(built_tiny.root) / "Hopper" / "base" / POLICY_SB3
     slim = tmp_path / "slim.zip"
     slim.write_bytes(slim_sb3_zip(full.read_bytes()))
-    with zipfile.ZipFile(io.BytesIO(slim.read_bytes())) as z:
+    with zipfile.ZipFile(io.BytesIO(slim.read_bytes())) as z, zipfile.ZipFile(full) as src:
         assert any(n.endswith("optimizer.pth") for n in z.namelist())
+        # members keep the source's timestamps, so reshipping an unchanged unit gives identical bytes
+        assert [(i.filename, i.date_time) for i in z.infolist()] == [(i.filename, i.date_time) for i in src.infolist()]
     obs = np.random.default_rng(0).normal(size=(7, 11)).astype(np.float32)
     a = SAC.load(full, device="cpu").predict(obs, deterministic=True)[0]
     b = SAC.load(slim, device="cpu").predict(obs, deterministic=True)[0]
