@@ -451,10 +451,16 @@ class ResultsStore:
                 row,
             )
 
-    def done_keys(self, method: str, config_hash: str) -> set[CellKey]:
-        """Keys of the cells this method configuration finished with status ok (errors are retried)."""
+    def done_keys(self, method: str, config_hash: str, *, with_reward: bool = False) -> set[CellKey]:
+        """Keys of the cells this method configuration finished with status ok (errors are retried).
+
+        ``with_reward`` also requires a measured reward: a run that asks for reward episodes redoes the
+        cells an earlier run finished without them (``--episodes 0``), instead of skipping them and
+        leaving their reward empty.
+        """
+        reward = " AND reward IS NOT NULL" if with_reward else ""
         rows = self._conn.execute(
-            f"SELECT {', '.join(KEY_FIELDS)} FROM cells WHERE method = ? AND config_hash = ? AND status = 'ok'",
+            f"SELECT {', '.join(KEY_FIELDS)} FROM cells WHERE method = ? AND config_hash = ? AND status = 'ok'{reward}",
             (method, config_hash),
         ).fetchall()
         return {CellKey.from_dict(dict(r)) for r in rows}

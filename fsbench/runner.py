@@ -355,7 +355,9 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
             device=config.device, command=config.command or " ".join(sys.argv)))
 
     # what is left to do
-    done = {name: results.done_keys(name, methods[name][1]) for name in methods} if not config.force else {n: set() for n in methods}
+    # A cell counts as done when it finished ok, and, if this run measures rewards, has one.
+    done = ({name: results.done_keys(name, methods[name][1], with_reward=config.episodes > 0) for name in methods}
+            if not config.force else {n: set() for n in methods})
     work: list[tuple[PretrainJob, str, list[int]]] = []
     skipped = 0
     for job in jobs:

@@ -308,6 +308,24 @@ def test_rerun_retries_failed_cells_only(built_tiny: Any, tmp_path: Path, capsys
     assert "failed: fail-adapt Hopper/jointdec-50-thighjoint 2-shot" in err and "massinc" not in err
 
 
+def test_rerun_with_reward_episodes_redoes_cells_finished_without_them(built_tiny: Any, tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+    results = tmp_path / "reward.sqlite"
+    args = run_args(built_tiny.root, results, "finetune", ("jointdec-50-thighjoint",), (0, 1))
+    code, out, _ = cli(capsys, *args)
+    assert code == 0 and "2 cells ok, 0 failed, 0 already done" in out
+    with ResultsStore(results, create=False) as store:
+        assert [c.reward for c in store.cells()] == [None, None]
+    code, out, _ = cli(capsys, *args, "--episodes", "1")  # rewards asked for: both cells are redone
+    assert code == 0 and "2 cells ok, 0 failed, 0 already done" in out
+    with ResultsStore(results, create=False) as store:
+        cells = store.cells()
+        assert len(cells) == 2 and all(c.reward is not None and c.target_reward for c in cells)
+    for extra in (("--episodes", "1"), ()):  # now done either way
+        code, out, _ = cli(capsys, *args, *extra)
+        assert code == 0 and "0 cells ok, 0 failed, 2 already done" in out
+
+
 def test_many_failures_are_counted(built_tiny: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from fsbench.cli.run import MAX_FAILURES_SHOWN
 

@@ -68,7 +68,8 @@ def _method_config(items: tuple[str, ...], methods: tuple[str, ...]) -> dict[str
 @click.option("--variants", default=None, help="Comma-separated variant ids or Env/id keys (default: all).")
 @click.option("--seeds", default=3, show_default=True, type=click.IntRange(min=1), help="Seeds 0..N-1.")
 @click.option("--episodes", default=0, show_default=True, type=click.IntRange(min=0),
-              help="1000-step reward blocks per cell for the adapted and the target policy (0: no reward).")
+              help="1000-step reward blocks per cell for the adapted and the target policy (0: no reward; "
+                   "with E > 0, cells stored without a reward are redone).")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="Parallel workers (default: CPU count).")
 @click.option("--backend", type=click.Choice(["local", "ray"]), default="local", show_default=True)
 @click.option("--address", default=None, help="Ray cluster address (ray backend; default: start a local Ray).")
