@@ -115,6 +115,7 @@ def main() -> None:
     def adapt(method: FineTuning, support: Support) -> None:
         copy.deepcopy(method).adapt(support)  # what the runner does per task
 
+    torch.set_flush_denormal(True)  # as the runner's tasks (fsbench.runner.worker_torch_settings)
     for t in threads:
         torch.set_num_threads(t)
         peak = matmul_peak(args.matmul, 3, args.device)

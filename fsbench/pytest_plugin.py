@@ -277,7 +277,7 @@ class FsbenchSession:
         import torch
 
         from fsbench.results import CellKey, CellResult
-        from fsbench.runner import RunConfig, evaluate_task, plan, pretrain_method, pretrain_task
+        from fsbench.runner import RunConfig, evaluate_task, plan, pretrain_method, pretrain_task, worker_torch_settings
         from fsbench.store import atomic_write
         from fsbench.suite import Unit
 
@@ -303,7 +303,7 @@ class FsbenchSession:
                 if r.registered:
                     pretrain_task(job, suite.name, self.root, r.overrides, device, str(cache))
                 else:
-                    torch.set_num_threads(1)
+                    worker_torch_settings()
                     cache_dir = cache.with_suffix(".d")
                     cache_dir.mkdir(parents=True, exist_ok=True)
                     method_obj = pretrain_method(r.cls(r.config), job, self.store, device, cache_dir)

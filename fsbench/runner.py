@@ -12,6 +12,13 @@ both run by the same backends as the dataset builder (:mod:`fsbench.backends`):
    ``episodes > 0``, the adapted policy's mean return over ``episodes`` 1000-step blocks (reset when
    an episode ends, deterministic actions) next to the target policy's return on the same seeds.
 
+Both tasks run with :func:`worker_torch_settings`: one torch thread per worker and denormal floats
+flushed to zero. The second matters: weight decay drives the weights of dead ReLU units towards 0,
+into the denormal range, and MKL's sgemm slows down several-fold on denormal operands (measured on
+Multi-Task's Hopper pretraining, lr 0.01, batch 1024: 61k samples/s in the first 1000 Adam steps,
+12k after 6000 steps with ~15k denormal weights; 74-88k throughout with flushing). Flushing changes
+values below ~1.2e-38 to 0, which no loss here can see.
+
 A cell whose method raises, or returns wrong shapes or non-finite actions, is recorded as an error
 and the run goes on. Every finished cell is written to the results store in its own transaction;
 rerunning the same command skips finished cells (``force`` redoes them).
@@ -164,14 +171,22 @@ def _pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Pa
     )
 
 
+def worker_torch_settings() -> None:
+    """Configure torch as every runner task does: one intra-op thread (tasks run in parallel, and these
+    small networks gain nothing from more), denormals flushed to zero (see the module docstring).
+    Process-wide; third-party methods get the same settings."""
+    import torch
+
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+
+
 def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, overrides: dict[str, str],
                   device: str, cache_path: str) -> str:
     """Pretrain ``job``'s method and pickle it to ``cache_path`` (a worker task). Returns the path."""
-    import torch
-
     from fsbench.registry import instantiate
 
-    torch.set_num_threads(1)
+    worker_torch_settings()
     store = Store(get_suite(suite_name), store_root)
     method, _, _ = instantiate(job.method, overrides)
     cache_dir = Path(cache_path).with_suffix(".d")
@@ -215,13 +230,11 @@ def reward_seed(suite: str, variant: str, seed: int) -> str:
 def evaluate_task(job: PretrainJob, variant_key: str, shots: Sequence[int], suite_name: str, store_root: str | None,
                   cache_path: str, episodes: int) -> list[dict[str, Any]]:
     """Adapt and score one variant for every K in ``shots`` (a worker task); one dict per cell."""
-    import torch
-
     from fsbench.builder import unit_env_factory
     from fsbench.method import Support
     from fsbench.rollouts import rollout
 
-    torch.set_num_threads(1)
+    worker_torch_settings()
     suite = get_suite(suite_name)
     store = Store(suite, store_root)
     unit = suite.unit(variant_key)

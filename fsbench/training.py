@@ -57,7 +57,9 @@ def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | to
 
     ``params`` restricts what is trained (Head Fine-Tuning passes only the head); the rest of the
     network is left untouched. Minibatch order comes from ``seed``, so a run is reproducible. Data and
-    network stay on the network's device.
+    network stay on the network's device. Called outside the runner, consider
+    ``torch.set_flush_denormal(True)`` as the runner does (:func:`fsbench.runner.worker_torch_settings`):
+    long runs with weight decay otherwise slow down several-fold on denormal weights.
     """
     device = next(net.parameters()).device
     x = torch.as_tensor(obs, dtype=torch.float32, device=device)
