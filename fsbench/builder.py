@@ -324,18 +324,19 @@ class BuildReport:
     wall_time_s: float
 
 
-def unit_complete(store: Store, unit: Unit, verify: bool = True) -> bool:
+def unit_complete(store: Store, unit: Unit, verify: bool = True, skip: tuple[str, ...] = ()) -> bool:
     """Whether every artifact of ``unit`` is recorded, present and (``verify``) matches its sha256.
 
     :func:`build` skips complete units, so a corrupt file or an unreadable manifest must make a unit
     incomplete, or the rebuild command a DataError names would do nothing. ``verify=False`` skips the
-    hashing (for a quick status).
+    hashing (for a quick status); ``skip`` leaves artifacts out of the check (status uses it for a
+    shipped unit whose rollouts are regenerated on first use).
     """
     try:
         m = store.manifest(unit)
     except DataError:
         return False
-    names = [POLICY, POLICY_SB3, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML])
+    names = [n for n in [POLICY, POLICY_SB3, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML]) if n not in skip]
     if not (m and "evaluation" in m):
         return False
     if verify:

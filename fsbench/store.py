@@ -180,8 +180,26 @@ class Store:
             raise DataError(f"cannot read {TRAJECTORIES} of {unit.key}: {exc}", path, self.rebuild_command(unit)) from exc
 
     # ---------------------------------------------------------------- status and verification
+    def rollouts_pending(self, unit: Unit) -> bool:
+        """Whether ``unit`` is a shipped unit whose trajectories were never generated on this machine.
+
+        The package ships policies, not trajectories: their manifest (marked ``shipped``) keeps the
+        trajectories' sha256 and ``fsbench run`` or ``fsbench data build`` regenerates them from the
+        shipped policy on first use, checked against it. Until then the missing file is expected, not
+        a problem; a corrupt or missing *shipped* file still is.
+        """
+        try:
+            m = self.manifest(unit)
+        except DataError:
+            return False
+        return bool(m and "shipped" in m and TRAJECTORIES in m.get("files", {})
+                    and self.file_path(unit, TRAJECTORIES) is None)
+
     def verify(self, units: list[Unit] | None = None) -> list[Problem]:
-        """Check every recorded file of every unit against its manifest; missing units are problems too."""
+        """Check every recorded file of every unit against its manifest; missing units are problems too.
+
+        The trajectories of shipped units not generated yet (:meth:`rollouts_pending`) are skipped.
+        """
         problems: list[Problem] = []
         for unit in units or self.suite.units():
             try:
@@ -193,7 +211,8 @@ class Store:
                 problems.append(Problem(unit.key, MANIFEST, "not built"))
                 continue
             expected = [POLICY, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML])
-            for name in sorted(set(m.get("files", {})) | set(expected)):
+            pending = {TRAJECTORIES} if self.rollouts_pending(unit) else set()
+            for name in sorted((set(m.get("files", {})) | set(expected)) - pending):
                 try:
                     self.verified_path(unit, name)
                 except DataError as exc:

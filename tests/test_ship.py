@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import shutil
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -56,13 +57,39 @@ def test_rollouts_regenerate_from_shipped_policies_and_match_the_reference(shipp
     unit = suite.unit("Hopper/massinc-200-torsogeom")
     with pytest.raises(DataError, match="trajectories.npz"):
         store.load_trajectories(unit)
-    assert store.verify([unit]) != []  # missing trajectories are a problem until regenerated
+    # a fresh clone: the shipped files verify, the rollouts are pending (not a problem)
+    assert store.rollouts_pending(unit) and store.verify([unit]) == []
     report = build(suite, units=[unit], root=store.root, progress=False, shipped_root=shipped)
     store = Store(suite, tmp_path / "home", shipped_root=shipped)
     assert report.built == [unit.key]
     m = store.manifest(unit)
     assert m is not None and m["rollouts"]["regenerated"]["matches_reference"] is True
-    assert store.verify([unit]) == []
+    assert store.verify([unit]) == [] and not store.rollouts_pending(unit)
     # the policy was read from the shipped copy, not trained again or copied
     assert not (store.root / unit.key / POLICY).exists()
     assert store.load_trajectories(unit).obs.shape == (60, 50, 11)
+
+
+def test_status_and_verify_on_a_fresh_clone(shipped: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """What a user sees before the first run: every shipped unit is "shipped" and ``verify`` passes;
+    a flipped byte in a shipped file still fails it, naming the file."""
+    from cli_helpers import cli
+
+    copy = tmp_path / "pkg" / "tiny"
+    shutil.copytree(shipped, copy)
+    monkeypatch.setattr("fsbench.store.shipped_dir", lambda: copy.parent)
+    monkeypatch.setattr("fsbench.cli.data.shipped_dir", lambda: copy.parent)
+    monkeypatch.setenv("FSBENCH_HOME", str(tmp_path / "home"))
+    code, out, _ = cli(capsys, "data", "status", "--suite", "tiny")
+    n = len(get_suite("tiny").units())
+    assert code == 0 and f"tiny: {n} units: {n} shipped" in out and "rollouts regenerated on first use" in out
+    code, out, _ = cli(capsys, "data", "verify", "--suite", "tiny")
+    assert code == 0 and f"{n} units verified, all checksums match" in out
+    assert f"the rollouts of {n} shipped units are not generated yet" in out  # the base unit has rollouts too
+    policy = copy / "Hopper" / "jointdec-50-thighjoint" / POLICY
+    data = bytearray(policy.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    policy.write_bytes(bytes(data))
+    code, out, _ = cli(capsys, "data", "verify", "--suite", "tiny")
+    assert code == 1 and "Hopper/jointdec-50-thighjoint: policy.safetensors" in out and "corrupt" in out

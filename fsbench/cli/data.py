@@ -126,6 +126,9 @@ def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
         ckpt = checkpoint_steps(store, unit)
         if ckpt:
             detail += f", checkpoint at {ckpt}"
+    elif manifest is not None and store.rollouts_pending(unit) and unit_complete(store, unit, verify=False,
+                                                                                 skip=(TRAJECTORIES,)):
+        state, detail = "shipped", "rollouts regenerated on first use"
     elif manifest is not None:
         state, detail = "partial", "some artifacts missing"
     else:
@@ -209,7 +212,7 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
         rows.append(row)
     headers = ["unit", "state", "progress", "return/1k", "dist/1k", "traj return", "train time", "files"]
     click.echo(tabulate(rows, headers=headers, tablefmt="simple", disable_numparse=True))
-    order = ["built", "imported", "in progress", "interrupted", "partial", "corrupt", "missing"]
+    order = ["built", "shipped", "imported", "in progress", "interrupted", "partial", "corrupt", "missing"]
     parts = [f"{counts[s]} {s}" for s in order if counts.get(s)]
     where = f"home: {store.root}"
     shipped = shipped_dir() / suite.name
@@ -227,13 +230,19 @@ def verify_cmd(suite_name: str, root: Path | None) -> None:
     store = open_store(suite, root)
     units = suite.units()
     problems = store.verify(units)
+    pending = [u for u in units if store.rollouts_pending(u)]
     for p in problems:
         click.echo(str(p))
+    note = ""
+    if pending:
+        note = (f"; the rollouts of {len(pending)} shipped units are not generated yet (`fsbench run` regenerates "
+                f"them on first use, `fsbench data build --suite {suite.name}` now; both check them against the "
+                "shipped sha256)")
     if problems:
         bad = len({p.unit for p in problems})
-        click.echo(f"{len(problems)} problem(s) in {bad} of {len(units)} units of {suite.name}")
+        click.echo(f"{len(problems)} problem(s) in {bad} of {len(units)} units of {suite.name}{note}")
         sys.exit(1)
-    click.echo(f"{len(units)} units verified, all checksums match")
+    click.echo(f"{len(units)} units verified, all checksums match{note}")
 
 
 @data.command("import-imujoco")
