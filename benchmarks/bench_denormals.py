@@ -7,7 +7,9 @@ and MKL's sgemm is several times slower on denormal operands, so the fit slows d
 
 This script runs the same fit (same data, init and minibatch order) twice, in fresh subprocesses so
 the process-wide flag cannot leak, and prints the samples/s of every block of Adam steps and the
-number of denormal weights:
+number of denormal weights. It spells out the minibatch loop instead of calling
+:func:`fsbench.training.fit` because the slowdown builds up *within* one optimizer run, and ``fit``
+reports nothing until it returns:
 
     python benchmarks/bench_denormals.py --samples 100000 --steps 6000
 

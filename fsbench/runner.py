@@ -14,10 +14,11 @@ both run by the same backends as the dataset builder (:mod:`fsbench.backends`):
 
 Both tasks run with :func:`worker_torch_settings`: one torch thread per worker and denormal floats
 flushed to zero. The second matters: weight decay drives the weights of dead ReLU units towards 0,
-into the denormal range, and MKL's sgemm slows down several-fold on denormal operands (measured on
-Multi-Task's Hopper pretraining, lr 0.01, batch 1024: 61k samples/s in the first 1000 Adam steps,
-12k after 6000 steps with ~15k denormal weights; 74-88k throughout with flushing). Flushing changes
-values below ~1.2e-38 to 0, which no loss here can see.
+into the denormal range, and MKL's sgemm slows down several-fold on denormal operands
+(``python benchmarks/bench_denormals.py --samples 100000 --steps 5000``, Multi-Task's lr 0.01 and
+batch 1024 on mini Hopper data: 97k samples/s over the first 1000 Adam steps, 14k by step 5000 with
+~10k denormal weights; 97-106k throughout with flushing, same losses). Flushing changes values below
+~1.2e-38 to 0, which no loss here can see.
 
 A cell whose method raises, or returns wrong shapes or non-finite actions, is recorded as an error
 and the run goes on. Every finished cell is written to the results store in its own transaction;
