@@ -23,7 +23,7 @@ import io
 import json
 import math
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -267,32 +267,40 @@ def reference_scores(cells: Iterable[CellResult]) -> dict[str, dict[str, Any]]:
     return {k: scores[k] for k in sorted(scores)}
 
 
-def write_leaderboards(
-    cells: Iterable[CellResult], out_dir: str | PathLike[str], header_lines: Sequence[str] = ()
-) -> list[Path]:
+HeaderLines = Sequence[str] | Callable[[Sequence[CellResult]], Sequence[str]]
+"""Provenance lines for a file: fixed, or computed from the cells that file shows."""
+
+
+def write_leaderboards(cells: Iterable[CellResult], out_dir: str | PathLike[str], header_lines: HeaderLines = ()) -> list[Path]:
     """Write ``<env>.md`` per env, ``overall.md``, ``README.md`` (all sections) and ``scores.json``.
 
     ``header_lines`` (the command, commit, manifest hash and date, from the caller) head every file so
-    each leaderboard says how its numbers were produced. ``scores.json`` is
-    ``{"header": [...], "scores": reference_scores(cells)}``; read it back with
+    each leaderboard says how its numbers were produced. Given a callable, it is called with the
+    cells each file shows, so ``Hopper.md`` cites only the runs that produced Hopper's cells.
+    ``scores.json`` is ``{"header": [...], "scores": reference_scores(cells)}``; read it back with
     :func:`load_reference_scores`. Returns the written paths.
     """
     cells = list(cells)
+
+    def header(shown: Sequence[CellResult]) -> list[str]:
+        return list(header_lines(shown) if callable(header_lines) else header_lines)
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = aggregate(cells)
     written: list[Path] = []
     for env in _env_order(r["env"] for r in rows):
         title = "fsbench leaderboard: overall" if env == OVERALL else f"fsbench leaderboard: {env}"
-        text = "\n\n".join([*_preamble(title, header_lines, cells), _section(rows, env)]) + "\n"
+        shown = cells if env == OVERALL else [c for c in cells if c.key.env == env]
+        text = "\n\n".join([*_preamble(title, header(shown), shown), _section(rows, env)]) + "\n"
         path = out / (OVERALL_FILE if env == OVERALL else f"{env}.md")
         path.write_text(text)
         written.append(path)
     readme = out / "README.md"
-    readme.write_text(render_markdown(cells, header_lines=header_lines))
+    readme.write_text(render_markdown(cells, header_lines=header(cells)))
     written.append(readme)
     scores = out / SCORES_FILE
-    scores.write_text(json.dumps({"header": list(header_lines), "scores": reference_scores(cells)}, indent=2) + "\n")
+    scores.write_text(json.dumps({"header": header(cells), "scores": reference_scores(cells)}, indent=2) + "\n")
     written.append(scores)
     return written
 

@@ -240,6 +240,24 @@ def test_cli_write(results_db: Path, tmp_path: Path) -> None:
     assert "Results produced by: `fsbench run --method A --suite tiny`" in hopper
     assert "fsbench commit: `deadbeef`" in hopper and "Dataset manifest hash: `manifest123`" in hopper
     assert "Rendered: " in hopper and (out / "scores.json").is_file() and (out / "overall.md").is_file()
+    assert f"by `fsbench leaderboard --results {results_db} --write {out}`" in hopper  # the exact command
+
+
+def test_cli_write_cites_per_env_runs(results_db: Path, tmp_path: Path) -> None:
+    """An env's file cites only the runs that produced that env's cells; overall cites them all."""
+    store = ResultsStore(results_db)
+    with store:
+        by_env = {(c.key.env, c.run_id) for c in store.cells()}
+        runs = {r.run_id: r.command for r in store.runs()}
+    out = tmp_path / "boards"
+    assert CliRunner().invoke(cli, ["leaderboard", "--results", str(results_db), "--write", str(out)]).exit_code == 0
+    overall = (out / "overall.md").read_text()
+    for env in {e for e, _ in by_env}:
+        text = (out / f"{env}.md").read_text()
+        for run_id, command in runs.items():
+            cited = f"Results produced by: `{command}`" in text
+            assert cited == ((env, run_id) in by_env), (env, command)
+            assert f"`{command}`" in overall
 
 
 def test_cli_missing_results(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

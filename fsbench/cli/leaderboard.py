@@ -24,11 +24,14 @@ def _distinct(values: Sequence[str | None]) -> list[str]:
     return list(seen)
 
 
-def header_lines(runs: Sequence[RunRecord], cells: Sequence[CellResult], results: Path) -> list[str]:
+def header_lines(
+    runs: Sequence[RunRecord], cells: Sequence[CellResult], results: Path, rendered_by: str = "fsbench leaderboard"
+) -> list[str]:
     """Provenance lines for a leaderboard: the run commands, commits, manifest hashes and dates.
 
-    Only the runs that produced the shown cells are named, so a filtered leaderboard (``--method``)
-    does not cite unrelated runs.
+    Only the runs that produced the shown cells are named, so a filtered leaderboard (``--method``,
+    or one env's file) does not cite unrelated runs. ``rendered_by`` is the exact command that
+    rendered the file, so a reader can regenerate it from the store.
     """
     used = {c.run_id for c in cells}
     runs = [r for r in runs if r.run_id in used]
@@ -40,7 +43,7 @@ def header_lines(runs: Sequence[RunRecord], cells: Sequence[CellResult], results
     if stamps:
         lines.append(f"Results recorded: {stamps[0]} to {stamps[-1]}")
     now = datetime.now(UTC).isoformat(timespec="seconds")
-    lines.append(f"Rendered: {now} from `{results}` by `fsbench leaderboard`")
+    lines.append(f"Rendered: {now} from `{results}` by `{rendered_by}`")
     return lines
 
 
@@ -82,11 +85,13 @@ def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Pa
         cells = [c for c in cells if c.key.method in methods]
     if not any(c.status == "ok" for c in cells):
         raise DataError("no finished (status ok) cells to rank", results)
-    lines = header_lines(runs, cells, results)
+    args = ["fsbench leaderboard", f"--results {results}", *(f"--method {m}" for m in methods)]
     if write_dir is not None:
-        for path in write_leaderboards(cells, write_dir, lines):
+        rendered_by = " ".join([*args, f"--write {write_dir}"])
+        for path in write_leaderboards(cells, write_dir, lambda shown: header_lines(runs, shown, results, rendered_by)):
             click.echo(str(path))
         return
+    lines = header_lines(runs, cells, results, " ".join(args + ([f"--format {fmt}"] if fmt != "md" else [])))
     if fmt == "md":
         text = render_markdown(cells, header_lines=lines)
     elif fmt == "csv":
