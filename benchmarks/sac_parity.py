@@ -1,0 +1,128 @@
+"""Learning parity of SAC trainers: evaluation return over training, per trainer, unit and seed.
+
+Each run trains one SAC agent on a unit's env (``Hopper/base``, ``Walker2d/massinc-200-thighgeom``,
+...) for ``--steps`` env steps and, every ``--eval-every`` steps, measures the deterministic policy
+with the builder's protocol (:func:`fsbench.rollouts.rollout`: ``--eval-blocks`` blocks of 1000
+steps, reset when an episode ends; the same reset seeds for every trainer and checkpoint). One JSON
+file per (trainer, unit, seed) lands in ``--out``; a finished file is skipped, so the script resumes.
+
+    python benchmarks/sac_parity.py --trainer sb3 --unit Hopper/base --seeds 0,1,2
+    python benchmarks/sac_parity.py --table        # the committed table, from the JSON files
+
+The seeds are SAC seeds (``SAC(seed=...)``), not suite seeds: parity is about the trainer, so both
+trainers are run on the same seeds and compared against the spread over seeds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+OUT = Path(__file__).parent / "parity"
+
+
+def _unit(key: str) -> Any:
+    from fsbench.suite import Unit
+    from fsbench.variants import parse_variant
+
+    env, _, vid = key.partition("/")
+    return Unit(env, None if vid == "base" else parse_variant(key))
+
+
+def evaluate(unit: Any, act: Any, blocks: int) -> dict[str, float]:
+    """Mean return and forward distance of ``act`` over ``blocks`` 1000-step blocks (fixed seeds)."""
+    from fsbench.builder import unit_env_factory
+    from fsbench.rollouts import rollout
+
+    _, stats = rollout(unit_env_factory(unit), act, blocks, 1000, f"parity/{unit.key}/eval", record=False)
+    return {"return": stats.mean_return, "distance": stats.mean_distance}
+
+
+def run_sb3(unit: Any, seed: int, steps: int, every: int, blocks: int) -> list[dict[str, float]]:
+    import numpy as np
+    import torch
+    from stable_baselines3 import SAC
+
+    from fsbench.builder import unit_env_factory
+
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", unit_env_factory(unit)(), seed=seed, device="cpu", verbose=0,
+                buffer_size=min(1_000_000, steps))
+    curve = []
+    t0 = time.time()
+    while model.num_timesteps < steps:
+        model.learn(every, reset_num_timesteps=False, progress_bar=False)
+        train_s = time.time() - t0
+
+        def act(obs: np.ndarray) -> np.ndarray:
+            return model.predict(obs, deterministic=True)[0]
+
+        curve.append({"steps": int(model.num_timesteps), **evaluate(unit, act, blocks), "train_wall_s": train_s})
+        print(f"sb3 {unit.key} seed {seed}: {curve[-1]}", file=sys.stderr, flush=True)
+        t0 = time.time() - train_s
+    return curve
+
+
+TRAINERS = {"sb3": run_sb3}
+
+
+def table(out: Path) -> str:
+    """A markdown table: mean ± std over seeds of the evaluation return, per unit, trainer and step."""
+    import numpy as np
+
+    runs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for f in sorted(out.glob("*.json")):
+        r = json.loads(f.read_text())
+        runs.setdefault((r["unit"], r["trainer"]), []).append(r)
+    lines = []
+    for unit in sorted({u for u, _ in runs}):
+        steps = sorted({p["steps"] for (u, _), rs in runs.items() if u == unit for r in rs for p in r["curve"]})
+        lines += [f"\n### {unit}\n", "| trainer | seeds | " + " | ".join(f"{s // 1000}k" for s in steps) + " |",
+                  "|---|---|" + "---|" * len(steps)]
+        for (u, trainer), rs in sorted(runs.items()):
+            if u != unit:
+                continue
+            cells = []
+            for s in steps:
+                vals = [p["return"] for r in rs for p in r["curve"] if p["steps"] == s]
+                cells.append(f"{np.mean(vals):.0f} ± {np.std(vals):.0f}" if vals else "")
+            lines.append(f"| {trainer} | {','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trainer", choices=sorted(TRAINERS), default="sb3")
+    ap.add_argument("--unit", default="Hopper/base")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--steps", type=int, default=100_000)
+    ap.add_argument("--eval-every", type=int, default=20_000)
+    ap.add_argument("--eval-blocks", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--table", action="store_true", help="print the table of the JSON files in --out and exit")
+    a = ap.parse_args()
+    if a.table:
+        print(table(a.out))
+        return
+    a.out.mkdir(parents=True, exist_ok=True)
+    unit = _unit(a.unit)
+    for seed in (int(s) for s in a.seeds.split(",")):
+        path = a.out / f"{a.trainer}-{a.unit.replace('/', '_')}-seed{seed}.json"
+        if path.exists():
+            continue
+        t0 = time.time()
+        curve = TRAINERS[a.trainer](unit, seed, a.steps, a.eval_every, a.eval_blocks)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"trainer": a.trainer, "unit": a.unit, "seed": seed, "steps": a.steps,
+                                   "eval_every": a.eval_every, "eval_blocks": a.eval_blocks, "curve": curve,
+                                   "wall_s": time.time() - t0, "pid": os.getpid()}, indent=1))
+        os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    main()
