@@ -15,6 +15,14 @@ the buffer never wraps within 1e6 steps, so updates are the same. Runs alternate
 and the best of each is reported; on a loaded machine the figures are noisy.
 
     python benchmarks/bench_sac.py --steps 2000 --repeats 1
+
+``--batched 1,4,8,16`` adds the batched trainer (:class:`fsbench.sac.BatchedTrainer`, N Hopper agents
+with seeds 0..N-1, ``--batched-steps`` env steps each, ``--threads`` torch threads) against plain SB3
+measured in the same run: env steps/s per agent and in aggregate, the ratio to SB3, and the share of
+the FLOP ceiling its updates reach (the update's matmul FLOPs, :func:`update_flops`, over the time of
+the whole loop, against a big single-core ``torch.mm`` measured in the same run, times the threads).
+
+    python benchmarks/bench_sac.py --steps 600 --batched 1,4,8,16 --batched-steps 600 --skip-builder
 """
 
 from __future__ import annotations
@@ -60,11 +68,54 @@ def bench_sb3(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def update_flops(obs_dim: int, act_dim: int, batch: int = 256, hidden: tuple[int, int] = (256, 256)) -> float:
+    """Matmul FLOPs of one batched-trainer gradient step of one agent (SB3 adds one critic weight-gradient
+    pass in its actor loss, ~ +12 %): actor forward on obs and next obs and its backward; target, current
+    and actor-loss passes of the twin critics, backward through the current critics (weights and inputs)
+    and, for the actor loss, through their inputs only."""
+    h1, h2 = hidden
+    actor = 2 * batch * (obs_dim * h1 + h1 * h2 + h2 * 2 * act_dim)
+    critics = 2 * 2 * batch * ((obs_dim + act_dim) * h1 + h1 * h2 + h2)
+    actor_first, critic_first = 2 * batch * obs_dim * h1, 2 * 2 * batch * (obs_dim + act_dim) * h1
+    return 4 * actor - actor_first + 6 * critics - critic_first
+
+
+def matmul_peak(threads: int, size: int = 2048, repeats: int = 5) -> float:
+    """GFLOP/s of a ``size``-square float32 ``torch.mm`` with ``threads`` threads."""
+    import torch
+
+    torch.set_num_threads(threads)
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return repeats * 2 * size ** 3 / (time.perf_counter() - t0) / 1e9
+
+
+def bench_batched(n: int, steps: int, threads: int) -> float:
+    """Env steps/s per agent of ``n`` batched SB3-default SAC agents on Hopper (wall-clock of ``learn``)."""
+    import torch
+
+    from fsbench.envs import make_env
+    from fsbench.sac import BatchedTrainer, Hyper
+
+    torch.set_num_threads(threads)
+    trainer = BatchedTrainer([lambda: make_env("Hopper")] * n, list(range(n)), Hyper(buffer_size=steps))
+    t0 = time.perf_counter()
+    trainer.learn(steps)
+    return steps / (time.perf_counter() - t0)
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=2000, help="SAC env steps per run (SB3 default learning_starts=100)")
     ap.add_argument("--checkpoint-every", type=int, default=None, help="builder checkpoint interval (default: steps)")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--batched", default="", help="comma-separated N of batched-trainer runs (e.g. 1,4,8,16)")
+    ap.add_argument("--batched-steps", type=int, default=600, help="env steps per agent of each batched run")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the batched runs")
+    ap.add_argument("--skip-builder", action="store_true", help="leave out the build_unit run")
     args = ap.parse_args(argv)
 
     import torch
@@ -74,18 +125,37 @@ def main(argv: list[str] | None = None) -> None:
         os.environ["FSBENCH_HOME"] = str(Path(tmp) / "home")  # variant XMLs etc. never touch the user's cache
         every = args.checkpoint_every or args.steps
         fs, sb = [], []
+        sizes = [int(x) for x in args.batched.split(",") if x]
+        batched: dict[int, list[float]] = {n: [] for n in sizes}
         for _ in range(args.repeats):
-            fs.append(bench_fsbench(args.steps, every, Path(tmp)))
+            if not args.skip_builder:
+                fs.append(bench_fsbench(args.steps, every, Path(tmp)))
             sb.append(bench_sb3(args.steps))
+            for n in sizes:
+                batched[n].append(bench_batched(n, args.batched_steps, args.threads))
+        peak = matmul_peak(1) * args.threads
+        torch.set_num_threads(1)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load avg {load:.2f}; "
           f"torch {torch.__version__}, {torch.get_num_threads()} thread; python {sys.version.split()[0]}")
     print(f"SAC Hopper, {args.steps} env steps (learning_starts=100, batch 256), best of {args.repeats}:")
-    rows = [(f"fsbench build_unit (checkpoint every {every})", fs), ("plain SB3 SAC.learn", sb)]
+    rows = ([] if args.skip_builder else [(f"fsbench build_unit (checkpoint every {every})", fs)])
+    rows.append(("plain SB3 SAC.learn", sb))
     width = max(len(name) for name, _ in rows)
     for name, runs in rows:
         print(f"  {name:<{width}}  {max(runs):8.1f} env steps/s   runs: " + ", ".join(f"{x:.1f}" for x in runs))
-    print(f"  ratio fsbench / SB3: {max(fs) / max(sb):.3f}")
+    if fs:
+        print(f"  ratio fsbench / SB3: {max(fs) / max(sb):.3f}")
+    if sizes:
+        flops = update_flops(11, 3)
+        print(f"batched trainer, {args.batched_steps} env steps per agent, {args.threads} thread(s); matmul peak "
+              f"{peak:.0f} GFLOP/s ({args.threads} x single-core torch.mm); update {flops / 1e6:.0f} MFLOP per agent:")
+        print("      N  steps/s per agent  aggregate  x SB3  % of FLOP ceiling")
+        learn_frac = max(0, args.batched_steps - 100) / args.batched_steps  # steps that also take a gradient step
+        for n in sizes:
+            per = max(batched[n])
+            gflops = per * n * learn_frac * flops / 1e9
+            print(f"  {n:5d}  {per:17.1f}  {per * n:9.1f}  {per * n / max(sb):5.2f}  {100 * gflops / peak:6.1f} %")
 
 
 if __name__ == "__main__":

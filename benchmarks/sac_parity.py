@@ -7,10 +7,14 @@ steps, reset when an episode ends; the same reset seeds for every trainer and ch
 file per (trainer, unit, seed) lands in ``--out``; a finished file is skipped, so the script resumes.
 
     python benchmarks/sac_parity.py --trainer sb3 --unit Hopper/base --seeds 0,1,2
+    python benchmarks/sac_parity.py --trainer batched --unit Hopper/base --seeds 0,1,2   # 3 agents at once
     python benchmarks/sac_parity.py --table        # the committed table, from the JSON files
 
 The seeds are SAC seeds (``SAC(seed=...)``), not suite seeds: parity is about the trainer, so both
-trainers are run on the same seeds and compared against the spread over seeds.
+trainers are run on the same seeds and compared against the spread over seeds. ``--trainer batched``
+trains all the seeds of a unit together, as the N agents of one :class:`fsbench.sac.BatchedTrainer`
+(each starts from the weights and RNG streams of ``SAC(seed=...)``), checkpointing under
+``--out/_work/`` after every evaluation so a killed run resumes.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -68,7 +73,41 @@ def run_sb3(unit: Any, seed: int, steps: int, every: int, blocks: int) -> list[d
     return curve
 
 
-TRAINERS = {"sb3": run_sb3}
+def run_batched(unit: Any, seeds: list[int], steps: int, every: int, blocks: int, work: Path) -> list[list[dict[str, float]]]:
+    """All ``seeds`` as one :class:`fsbench.sac.BatchedTrainer` (N = len(seeds) agents); resumable from ``work``.
+
+    After every evaluation the trainer state and the curves so far are checkpointed in ``work``, so a
+    killed run restarts from its last evaluation point (bit-identical continuation).
+    """
+    import torch
+
+    from fsbench.builder import unit_env_factory
+    from fsbench.sac import BatchedTrainer, Hyper
+
+    torch.set_num_threads(1)
+    trainer = BatchedTrainer([unit_env_factory(unit)] * len(seeds), seeds, Hyper(buffer_size=min(1_000_000, steps)))
+    curves: list[list[dict[str, float]]] = [[] for _ in seeds]
+    train_s = 0.0
+    if (work / "curves.json").exists():
+        trainer.load(work / "state")
+        saved = json.loads((work / "curves.json").read_text())
+        curves, train_s = saved["curves"], saved["train_wall_s"]
+    while trainer.num_timesteps < steps:
+        t0 = time.time()
+        trainer.learn(min(every, steps - trainer.num_timesteps))
+        train_s += time.time() - t0
+        for i, seed in enumerate(seeds):
+            curves[i].append({"steps": trainer.num_timesteps, **evaluate(unit, trainer.policy_act(i), blocks),
+                              "train_wall_s": train_s})
+            print(f"batched {unit.key} seed {seed}: {curves[i][-1]}", file=sys.stderr, flush=True)
+        trainer.save(work / "state")
+        tmp = work / "curves.tmp"
+        tmp.write_text(json.dumps({"curves": curves, "train_wall_s": train_s}))
+        os.replace(tmp, work / "curves.json")
+    return curves
+
+
+TRAINERS = ("sb3", "batched")
 
 
 def table(out: Path) -> str:
@@ -111,17 +150,34 @@ def main() -> None:
         return
     a.out.mkdir(parents=True, exist_ok=True)
     unit = _unit(a.unit)
-    for seed in (int(s) for s in a.seeds.split(",")):
-        path = a.out / f"{a.trainer}-{a.unit.replace('/', '_')}-seed{seed}.json"
-        if path.exists():
-            continue
-        t0 = time.time()
-        curve = TRAINERS[a.trainer](unit, seed, a.steps, a.eval_every, a.eval_blocks)
-        tmp = path.with_suffix(".tmp")
+    seeds = [int(s) for s in a.seeds.split(",")]
+
+    def path(seed: int) -> Path:
+        return a.out / f"{a.trainer}-{a.unit.replace('/', '_')}-seed{seed}.json"
+
+    def write(seed: int, curve: list[dict[str, float]], wall_s: float) -> None:
+        tmp = path(seed).with_suffix(".tmp")
         tmp.write_text(json.dumps({"trainer": a.trainer, "unit": a.unit, "seed": seed, "steps": a.steps,
                                    "eval_every": a.eval_every, "eval_blocks": a.eval_blocks, "curve": curve,
-                                   "wall_s": time.time() - t0, "pid": os.getpid()}, indent=1))
-        os.replace(tmp, path)
+                                   "wall_s": wall_s, "pid": os.getpid()}, indent=1))
+        os.replace(tmp, path(seed))
+
+    if a.trainer == "batched":  # the seeds train together, as N agents of one process
+        todo = [s for s in seeds if not path(s).exists()]
+        if todo:
+            t0 = time.time()
+            work = a.out / "_work" / f"batched-{a.unit.replace('/', '_')}-seeds{'_'.join(map(str, todo))}"
+            work.mkdir(parents=True, exist_ok=True)
+            curves = run_batched(unit, todo, a.steps, a.eval_every, a.eval_blocks, work)
+            for seed, curve in zip(todo, curves, strict=True):
+                write(seed, curve, time.time() - t0)
+            shutil.rmtree(work)  # the curves are written: the checkpoint is dead weight
+        return
+    for seed in seeds:
+        if path(seed).exists():
+            continue
+        t0 = time.time()
+        write(seed, run_sb3(unit, seed, a.steps, a.eval_every, a.eval_blocks), time.time() - t0)
 
 
 if __name__ == "__main__":

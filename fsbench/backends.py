@@ -1,29 +1,119 @@
 """Execution backends shared by the dataset builder and the benchmark runner.
 
-Both map a picklable, module-level function over a list of argument tuples: ``local`` uses a process
-pool (spawned workers, one task each at a time), ``ray`` uses Ray tasks (``pip install fsbench[ray]``;
-``address`` joins an existing cluster, otherwise a local Ray starts with ``workers`` CPUs). A task that
-raises is reported by index and does not stop the others. ``poll`` is called about once a second with
-the set of finished indices (for progress bars).
+Both map a picklable, module-level function over a list of argument tuples and report each task's
+result or error by index; one failed task never stops the others.
+
+- ``local`` (:class:`LocalPool`): a small supervisor of spawned worker processes, one task at a time
+  per worker over a pipe, workers reused across tasks. Tasks never run in the calling (driver)
+  process, also with one worker, so a task that kills its process (``os._exit``, a segfault, the OOM
+  killer) or hangs fails alone: the supervisor sees the worker's exit (or the ``timeout``), records
+  the cause for exactly that task ("worker died (exit code 3) ..."; "killed by signal 11 (SIGSEGV)";
+  "timed out after N s"), kills the worker and starts a fresh one for the tasks still queued.
+  ``concurrent.futures.ProcessPoolExecutor`` cannot do this: one dead worker marks its whole pool
+  broken and fails every queued task.
+- ``ray`` (:func:`run_ray`): Ray tasks (``pip install fsbench[ray]``; ``address`` joins a cluster,
+  otherwise a local Ray starts with ``workers`` CPUs), ``max_retries=0``; Ray reports a dead worker
+  as the task's error. At most as many tasks as there are CPUs are submitted at once, so a task's
+  ``timeout`` runs from its submission; one that runs over is cancelled with ``force=True`` (Ray
+  kills its worker).
+
+**Stops.** A ``KeyboardInterrupt`` in the driver (Ctrl-C; SIGTERM and SIGHUP too under
+:func:`stop_on_signals`) kills every worker at once, with its process group, and raises
+:class:`Interrupted`, which says which tasks were running and which were never started. Results
+already reported through ``on_done`` are the caller's to keep. Workers ignore SIGINT (the driver
+decides) and die with their driver even when it is killed with SIGKILL (``PR_SET_PDEATHSIG`` on
+Linux, else a watchdog thread), so no worker outlives its run.
+
+``poll`` is called about once a second with the set of finished indices (for progress bars).
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import signal
+import sys
+import threading
+import time
 import traceback
-from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from typing import Any
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, Self
 
 from fsbench.errors import FsbenchError
 
 Poll = Callable[[set[int]], None] | None
 OnDone = Callable[[int, Any, str | None], None] | None
 """Called in the driver as each task ends: ``(index, result or None, error text or None)``."""
+Map = Callable[..., tuple[list[Any], dict[int, str]]]
+"""``map(fn, tasks, poll=None, on_done=None) -> (results in index order, {index: error})``."""
+
+STOP_GRACE_S = 2.0
+STARTUP_GRACE_S = 120.0
+"""Extra time a task's ``timeout`` allows before its worker reports the start (a fresh worker imports
+torch first, which takes seconds on a loaded machine; the task's own clock starts after that)."""
+"""How long a worker asked to exit (end of a map) may take before it is killed."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """The driver was stopped (``signal``: SIGINT, SIGTERM or SIGHUP) while tasks were running.
+
+    ``running`` and ``queued`` are the indices of the tasks that were stopped mid-way and of those
+    never started (filled in by the backend that was mapping them).
+    """
+
+    def __init__(self, signal_name: str = "SIGINT", running: Sequence[int] = (), queued: Sequence[int] = ()):
+        super().__init__(signal_name)
+        self.signal = signal_name
+        self.running = list(running)
+        self.queued = list(queued)
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention: 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM)."""
+        return 128 + int(getattr(signal, self.signal, signal.SIGINT))
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Turn SIGINT, SIGTERM and SIGHUP into :class:`Interrupted` in the driver, for the duration.
+
+    A SIGTERM would otherwise end the driver without cleanup and leave its workers running. Only the
+    main thread can set signal handlers; elsewhere this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    names = [n for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n)]
+    previous = {n: signal.signal(getattr(signal, n), handler) for n in names}
+    try:
+        yield
+    finally:
+        for n, h in previous.items():
+            signal.signal(getattr(signal, n), h)
 
 
 def _describe(exc: BaseException) -> str:
     exc = getattr(exc, "cause", None) or exc  # a Ray task error wraps the task's own exception
     return "".join(traceback.format_exception_only(type(exc), exc)).strip()
+
+
+def describe_exit(exitcode: int | None) -> str:
+    """What a worker's exit code says: ``exit code 3`` or ``killed by signal 11 (SIGSEGV)``."""
+    if exitcode is None:
+        return "no exit code"
+    if exitcode < 0:
+        try:
+            name = signal.Signals(-exitcode).name
+        except ValueError:
+            name = "unknown signal"
+        return f"killed by signal {-exitcode} ({name})"
+    return f"exit code {exitcode}"
 
 
 class _Outcomes:
@@ -34,13 +124,23 @@ class _Outcomes:
         self.failed: dict[int, str] = {}
         self.on_done, self.poll = on_done, poll
 
+    def ok(self, i: int, result: Any) -> None:
+        self.results[i] = result
+        if self.on_done:
+            self.on_done(i, result, None)
+
+    def fail(self, i: int, error: str) -> None:
+        self.failed[i] = error
+        if self.on_done:
+            self.on_done(i, None, error)
+
     def settle(self, i: int, get: Callable[[], Any]) -> None:
         try:
-            self.results[i] = get()
+            result = get()
         except Exception as exc:  # noqa: BLE001 - one failed task must not stop the others
-            self.failed[i] = _describe(exc)
-        if self.on_done:
-            self.on_done(i, self.results.get(i), self.failed.get(i))
+            self.fail(i, _describe(exc))
+        else:
+            self.ok(i, result)
 
     def tick(self) -> None:
         if self.poll:
@@ -50,34 +150,211 @@ class _Outcomes:
         return [self.results[i] for i in sorted(self.results)], self.failed
 
 
-def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1,
-              poll: Poll = None, on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
-    """Run ``fn(*task)`` for every task in a spawned process pool (in this process when
-    ``workers == 1``: no start-up cost, easy debugging); returns (results, {index: error})."""
-    import multiprocessing as mp
+# ------------------------------------------------------------------------------------------ local workers
 
-    out = _Outcomes(on_done, poll)
+
+def _die_with_parent(parent: int) -> None:
+    """Make this worker die as soon as its driver does, however the driver ends."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
+                if os.getppid() != parent:  # the driver died before prctl took effect
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="fsbench-parent-watch", daemon=True).start()
+
+
+def _worker_main(conn: Any, parent: int) -> None:
+    """A worker's loop: receive ``(fn, args)``, run it, send ``("ok", result)`` or ``("error", text)``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole terminal group: the driver decides
+    if hasattr(os, "setpgrp"):
+        os.setpgrp()  # a group of its own, so the driver can kill whatever the task started with it
+    _die_with_parent(parent)
+    while True:
+        try:
+            message = conn.recv()
+        except (EOFError, OSError):
+            return
+        if message is None:
+            return
+        fn, args = message
+        conn.send(("started", None))  # the task's clock starts now, after start-up and unpickling
+        try:
+            reply: tuple[str, Any] = ("ok", fn(*args))
+        except BaseException as exc:  # noqa: BLE001 - SystemExit from a plugin fails its task, not the worker
+            reply = ("error", _describe(exc))
+        try:
+            conn.send(reply)
+        except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result
+            conn.send(("error", f"the task's result could not be sent back: {_describe(exc)}"))
+
+
+class _Worker:
+    def __init__(self, context: Any) -> None:
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=_worker_main, args=(child, os.getpid()), name="fsbench-worker")
+        self.process.start()
+        child.close()
+        self.task: int | None = None
+        self.started = 0.0
+
+    def kill(self) -> None:
+        """SIGKILL the worker and its process group (what its task started), then reap it."""
+        pid = self.process.pid
+        if pid is not None and self.process.exitcode is None:
+            try:
+                os.killpg(pid, signal.SIGKILL)
+            except (OSError, AttributeError):  # its own group not made yet, or not POSIX
+                pass
+            self.process.kill()
+        self.process.join(timeout=5)
+        self.conn.close()
+
+    def stop(self) -> None:
+        """Ask an idle worker to exit; kill it if it does not within :data:`STOP_GRACE_S`."""
+        try:
+            self.conn.send(None)
+        except OSError:
+            pass
+        self.process.join(timeout=STOP_GRACE_S)
+        self.kill()
+
+
+class LocalPool:
+    """Spawned worker processes that run tasks one at a time each (see the module docstring).
+
+    Use as a context manager; :meth:`map` may be called several times (the runner pretrains and then
+    evaluates with the same workers, so the ~1-2 s start-up of a worker is paid once per run).
+    """
+
+    def __init__(self, workers: int = 1, timeout: float | None = None):
+        import multiprocessing as mp
+
+        self.size = max(1, workers)
+        self.timeout = timeout if timeout and timeout > 0 else None
+        self._context = mp.get_context("spawn")
+        self._idle: list[_Worker] = []
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the idle workers (busy ones are killed by :meth:`map` before it returns or raises)."""
+        idle, self._idle = self._idle, []
+        for w in idle:
+            w.stop()
+
+    def map(self, fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], poll: Poll = None,
+            on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
+        """Run ``fn(*task)`` for every task; returns ``(results in index order, {index: error})``."""
+        from multiprocessing.connection import wait
+
+        out = _Outcomes(on_done, poll)
+        queue = deque(range(len(tasks)))
+        busy: list[_Worker] = []
+        try:
+            while queue or busy:
+                while queue and len(busy) < self.size:
+                    worker = self._idle.pop() if self._idle else _Worker(self._context)
+                    i = queue.popleft()
+                    try:
+                        worker.conn.send((fn, tasks[i]))
+                    except OSError:  # the worker died while idle: the task never started there
+                        worker.kill()
+                        queue.appendleft(i)
+                        continue
+                    worker.task, worker.started = i, time.monotonic() + STARTUP_GRACE_S
+                    busy.append(worker)
+                wait_s = 1.0
+                if self.timeout is not None:
+                    first = min(w.started for w in busy) + self.timeout
+                    wait_s = max(0.0, min(wait_s, first - time.monotonic()))
+                wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=wait_s)
+                for worker in list(busy):
+                    outcome = self._outcome(worker)
+                    if outcome is None:
+                        continue
+                    busy.remove(worker)
+                    task, worker.task = worker.task, None
+                    assert task is not None
+                    i = task
+                    kind, value = outcome
+                    if kind == "ok":
+                        self._idle.append(worker)
+                        out.ok(i, value)
+                    else:
+                        if kind != "error":  # the worker is gone or was killed: never reuse it
+                            worker.kill()
+                        else:
+                            self._idle.append(worker)
+                        out.fail(i, value)
+                out.tick()
+        except KeyboardInterrupt as exc:
+            running = sorted(w.task for w in busy if w.task is not None)
+            for worker in busy:
+                worker.kill()
+            busy.clear()
+            self.close()
+            stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
+            stopped.running, stopped.queued = running, list(queue)
+            if stopped is exc:
+                raise
+            raise stopped from exc
+        finally:
+            for worker in busy:  # an exception in a callback: no worker may outlive the map
+                worker.kill()
+        return out.ordered()
+
+    def _outcome(self, worker: _Worker) -> tuple[str, Any] | None:
+        """``("ok", result)``, ``("error", text)``, ``("died" | "timeout" | "broken", text)``, or None while
+        the task runs (a ``("started", None)`` message restarts its clock)."""
+        while worker.conn.poll():  # also true at end of file: recv then raises EOFError
+            try:
+                reply = worker.conn.recv()
+            except (EOFError, OSError):
+                break  # the pipe closed without a reply: the worker died, see below
+            except Exception as exc:  # noqa: BLE001 - a reply that does not unpickle in the driver
+                return "broken", f"the task's result could not be read: {_describe(exc)}"
+            if reply[0] != "started":
+                return reply  # type: ignore[no-any-return]
+            worker.started = time.monotonic()
+        if not worker.process.is_alive():
+            worker.process.join(timeout=5)
+            return "died", f"worker process died ({describe_exit(worker.process.exitcode)}) while running this task"
+        if self.timeout is not None and time.monotonic() - worker.started >= self.timeout:
+            return "timeout", f"timed out after {self.timeout:g} s (its worker process was killed)"
+        return None
+
+
+def run_local(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1,
+              poll: Poll = None, on_done: OnDone = None, timeout: float | None = None) -> tuple[list[Any], dict[int, str]]:
+    """Run ``fn(*task)`` for every task on ``workers`` spawned worker processes (never in this one);
+    ``timeout`` seconds per task (None: none). Returns ``(results in index order, {index: error})``."""
     if not tasks:
         return [], {}
-    if workers <= 1:
-        for i, t in enumerate(tasks):
-            out.settle(i, lambda t=t: fn(*t))
-            out.tick()
-        return out.ordered()
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=mp.get_context("spawn")) as pool:
-        futures: dict[Future[Any], int] = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
-            for f in done:
-                out.settle(futures[f], f.result)
-            out.tick()
-    return out.ordered()
+    with LocalPool(min(max(1, workers), len(tasks)), timeout) as pool:
+        return pool.map(fn, tasks, poll, on_done)
 
 
-def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1, address: str | None = None,
-            poll: Poll = None, on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
-    """Run ``fn(*task)`` as Ray tasks (one CPU each); same contract as :func:`run_local`."""
+# ------------------------------------------------------------------------------------------ Ray
+
+
+@contextmanager
+def _ray_session(workers: int, address: str | None) -> Iterator[Any]:
     try:
         import ray
     except ImportError as exc:
@@ -90,16 +367,80 @@ def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: i
             ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
         started = True
     try:
-        remote = ray.remote(num_cpus=1, max_retries=0)(fn)
-        refs = {remote.remote(*t): i for i, t in enumerate(tasks)}
-        out = _Outcomes(on_done, poll)
-        pending = list(refs)
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
-            for ref in done:
-                out.settle(refs[ref], lambda ref=ref: ray.get(ref))
-            out.tick()
-        return out.ordered()
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _ray_map(ray: Any, fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], in_flight: int, poll: Poll,
+             on_done: OnDone, timeout: float | None) -> tuple[list[Any], dict[int, str]]:
+    remote = ray.remote(num_cpus=1, max_retries=0)(fn)
+    out = _Outcomes(on_done, poll)
+    queue = deque(range(len(tasks)))
+    pending: dict[Any, tuple[int, float]] = {}
+    try:
+        while queue or pending:
+            while queue and len(pending) < in_flight:
+                i = queue.popleft()
+                pending[remote.remote(*tasks[i])] = (i, time.monotonic())
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in done:
+                i, _ = pending.pop(ref)
+                out.settle(i, functools.partial(ray.get, ref))
+            if timeout:
+                now = time.monotonic()
+                for ref, (i, started) in list(pending.items()):
+                    if now - started >= timeout:
+                        ray.cancel(ref, force=True)
+                        del pending[ref]
+                        out.fail(i, f"timed out after {timeout:g} s (its Ray task was cancelled)")
+            out.tick()
+    except KeyboardInterrupt as exc:
+        running = sorted(i for i, _ in pending.values())
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
+        stopped.running, stopped.queued = running, list(queue)
+        if stopped is exc:
+            raise
+        raise stopped from exc
+    return out.ordered()
+
+
+def run_ray(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], workers: int = 1, address: str | None = None,
+            poll: Poll = None, on_done: OnDone = None, timeout: float | None = None) -> tuple[list[Any], dict[int, str]]:
+    """Run ``fn(*task)`` as Ray tasks (one CPU each); same contract as :func:`run_local`."""
+    with _ray_session(workers, address) as ray:
+        return _ray_map(ray, fn, tasks, _ray_slots(ray, workers, address), poll, on_done, timeout)
+
+
+def _ray_slots(ray: Any, workers: int, address: str | None) -> int:
+    """Tasks in flight at once: the cluster's CPUs when joining one, else ``workers``."""
+    if address:
+        return max(1, int(ray.cluster_resources().get("CPU", workers)))
+    return max(1, workers)
+
+
+@contextmanager
+def executor(backend: str, workers: int = 1, address: str | None = None,
+             timeout: float | None = None) -> Iterator[Map]:
+    """A ``map(fn, tasks, poll=None, on_done=None)`` on ``backend`` (``local`` or ``ray``) whose workers (or
+    Ray session) live for the ``with`` block, so several maps share them."""
+    if backend == "local":
+        with LocalPool(workers, timeout) as pool:
+            yield pool.map
+    elif backend == "ray":
+        with _ray_session(workers, address) as ray:
+            slots = _ray_slots(ray, workers, address)
+
+            def ray_map(fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], poll: Poll = None,
+                        on_done: OnDone = None) -> tuple[list[Any], dict[int, str]]:
+                return _ray_map(ray, fn, tasks, slots, poll, on_done, timeout)
+
+            yield ray_map
+    else:
+        raise FsbenchError(f"unknown backend {backend!r}: choose local or ray")
+
+
+__all__ = ["Interrupted", "LocalPool", "describe_exit", "executor", "run_local", "run_ray", "stop_on_signals"]

@@ -14,7 +14,10 @@ Seeds derive from (suite seed, unit key, purpose), so every machine and backend 
 thing. ``replay buffer size = min(1e6, total steps)`` changes nothing (SB3's default buffer never
 wraps within fewer than 1e6 steps) but keeps checkpoints small. Backends: a local process pool, or
 Ray (``pip install fsbench[ray]``); both run the same :func:`build_unit`, which returns the final
-files so the driver can store them even when the worker's disk is not the driver's.
+files so the driver can store them even when the worker's disk is not the driver's. The driver
+stores each unit as it finishes; a stopped build (Ctrl-C, SIGTERM: :class:`BuildInterrupted`) kills
+its workers at once, never starts the queued units, and the units in progress keep their last
+checkpoint, so the same command resumes them.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from fsbench.backends import Interrupted
 from fsbench.errors import DataError, FsbenchError
 from fsbench.seeding import derive_seed
 from fsbench.store import (
@@ -84,33 +88,232 @@ def unit_env_factory(unit: Unit) -> Callable[[], Any]:
 # ------------------------------------------------------------------------------------------ progress
 
 
+def _pid_start(pid: int) -> int | None:
+    """When process ``pid`` started (clock ticks since boot, ``/proc/<pid>/stat``), None where unknown.
+
+    Recorded with the pid so that a later process reusing a dead builder's pid is not taken for it.
+    """
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+        return int(text[text.rindex(")") + 2:].split()[19])  # field 22, counted after "pid (comm)"
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _write_progress(store: Store, unit: Unit, stage: str, done: int, total: int) -> None:
+    """Record the build's stage and who runs it (pid, its start time and host: how status tells a dead build)."""
+    import socket
+
+    pid = os.getpid()
     atomic_write_json(store.work_dir(unit) / "progress.json",
-                      {"stage": stage, "done": int(done), "total": int(total), "time": time.time(), "pid": os.getpid()})
+                      {"stage": stage, "done": int(done), "total": int(total), "time": time.time(), "pid": pid,
+                       "pid_start": _pid_start(pid), "host": socket.gethostname()})
 
 
 def read_progress(store: Store, unit: Unit) -> dict[str, Any] | None:
-    """The last progress a worker reported for ``unit`` (None if no build ever started)."""
-    p = store.work_dir(unit) / "progress.json"
+    """The last progress a worker reported for ``unit`` (None if no build ever started, or unreadable)."""
+    from fsbench.store import read_regular
+
     try:
-        return json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError):
+        data = json.loads(read_regular(store.work_dir(unit) / "progress.json", 1 << 20))
+    except (OSError, DataError, ValueError):
         return None
+    return data if isinstance(data, dict) else None
+
+
+def progress_owner_alive(progress: dict[str, Any]) -> bool | None:
+    """Whether the process that wrote ``progress`` still runs: True or False when it ran on this host
+    (its pid is alive and, where recorded, started when it did), None when that cannot be told here
+    (another host, e.g. a Ray worker, or a record without host from an older fsbench)."""
+    import socket
+
+    pid = progress.get("pid")
+    if progress.get("host") != socket.gethostname() or not isinstance(pid, int) or pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, owned by another user
+        return True
+    recorded = progress.get("pid_start")
+    return recorded is None or _pid_start(pid) in (None, recorded)
 
 
 def checkpoint_steps(store: Store, unit: Unit) -> int:
     """SAC steps saved in the unit's last checkpoint (0 if none)."""
+    from fsbench.store import read_regular
+
     ptr = store.work_dir(unit) / "checkpoint.json"
     try:
-        return int(json.loads(ptr.read_text())["steps"])
-    except (OSError, json.JSONDecodeError, KeyError):
+        return int(json.loads(read_regular(ptr, 1 << 20))["steps"])
+    except (OSError, DataError, ValueError, KeyError, TypeError):
         return 0
 
 
 # ------------------------------------------------------------------------------------------ stages
 
 
-def _train_sac(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any]) -> Any:
+BATCHED_FINAL = "ckpt-batched-final"
+"""A unit's trained batched agent in its work dir (``agent.safetensors`` + ``agent.json``) until its
+policy files are stored; ``ckpt-`` so :func:`build_unit`'s end-of-build cleanup removes it."""
+
+
+def _train_sac(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any], device: str = "cpu") -> Any:
+    """The unit's trained SAC as a real SB3 ``SAC`` object, from the trainer ``suite.sac.trainer`` names."""
+    if suite.sac.trainer == "batched":
+        return _batched_model(suite, unit, store, manifest, device)
+    return _train_sb3(suite, unit, store, manifest)
+
+
+def _sac_hyper(suite: Suite, unit: Unit) -> Any:
+    from fsbench.sac import Hyper
+
+    return Hyper.from_sb3_kwargs({"buffer_size": min(1_000_000, suite.sac.steps_for(unit.env)), **suite.sac.kwargs},
+                                 f"suite {suite.name} [sac] kwargs")
+
+
+def train_batched(suite_name: str, unit_keys: list[str], root: str | None = None, shipped_root: str | None = None,
+                  device: str = "cpu") -> dict[str, dict[str, bytes]]:
+    """Train the SAC policies of ``unit_keys`` (one env) together, as the agents of one
+    :class:`fsbench.sac.BatchedTrainer`; returns ``{unit: {file name: bytes}}`` of each trained agent
+    (:data:`BATCHED_FINAL`'s files), which the driver writes into the unit's work dir (:func:`adopt_batched`).
+
+    Runs in a worker. Checkpoints (the complete trainer state, every ``sac.checkpoint_every`` steps) live in
+    the first unit's work dir under a name fixed by the group, so a killed group resumes bit for bit.
+    """
+    import hashlib
+
+    import torch
+
+    from fsbench.sac import BatchedTrainer
+
+    torch.set_num_threads(1)
+    suite = get_suite(suite_name)
+    store = Store(suite, root, shipped_root)
+    units = [suite.unit(k) for k in unit_keys]
+    total = suite.sac.steps_for(units[0].env)
+    hyper = _sac_hyper(suite, units[0])
+    seeds = [sac_seed(suite, u) for u in units]
+    group = hashlib.sha256(json.dumps(unit_keys).encode()).hexdigest()[:12]
+    work = store.work_dir(units[0]) / f"ckpt-batched-group-{group}"
+    work.mkdir(parents=True, exist_ok=True)
+    ptr = work / "checkpoint.json"
+    trainer = BatchedTrainer([unit_env_factory(u) for u in units], seeds, hyper, device)
+    train: dict[str, Any] = {"wall_time_s": 0.0, "resumed_from": []}
+    if ptr.exists():
+        state = json.loads(ptr.read_text())
+        trainer.load(work / state["dir"])
+        train = {"wall_time_s": float(state["wall_time_s"]), "resumed_from": [*state["resumed_from"], state["steps"]]}
+
+    def progress(t: BatchedTrainer) -> None:
+        for u in units:
+            _write_progress(store, u, "sac", t.num_timesteps, total)
+
+    while trainer.num_timesteps < total:
+        every = suite.sac.checkpoint_every
+        t0 = time.time()
+        trainer.learn(min(every - trainer.num_timesteps % every, total - trainer.num_timesteps), progress)
+        train["wall_time_s"] += time.time() - t0
+        steps = trainer.num_timesteps
+        tmp, ckpt = work / f".state-{steps}.tmp", work / f"state-{steps}"
+        shutil.rmtree(tmp, ignore_errors=True)
+        trainer.save(tmp)
+        shutil.rmtree(ckpt, ignore_errors=True)
+        os.replace(tmp, ckpt)
+        atomic_write_json(ptr, {"steps": steps, "dir": ckpt.name, "keys": unit_keys, **train})
+        for old in work.glob("state-*"):
+            if old != ckpt:
+                shutil.rmtree(old, ignore_errors=True)
+        for u in units:  # what `fsbench data status` reports as the checkpointed steps
+            atomic_write_json(store.work_dir(u) / "checkpoint.json", {"steps": steps, "trainer": "batched"})
+        progress(trainer)
+    out: dict[str, dict[str, bytes]] = {}
+    for i, (u, seed) in enumerate(zip(units, seeds, strict=True)):
+        from safetensors.torch import save
+
+        info = {"trainer": "batched", "seed": seed, "total_timesteps": trainer.num_timesteps,
+                "n_updates": trainer.agents.n_updates, "batch": unit_keys, "hyper": hyper.to_dict(), **train,
+                "steps_per_s": trainer.num_timesteps / max(train["wall_time_s"], 1e-9), "device": device}
+        out[u.key] = {"agent.safetensors": save(trainer.agents.get_agent(i)), "agent.json": json.dumps(info).encode()}
+        adopt_batched(store, u, out[u.key])
+    shutil.rmtree(work, ignore_errors=True)
+    return out
+
+
+def adopt_batched(store: Store, unit: Unit, files: dict[str, bytes]) -> None:
+    """Write a trained batched agent's files (:func:`train_batched`) into ``unit``'s work dir."""
+    d = store.work_dir(unit) / BATCHED_FINAL
+    d.mkdir(parents=True, exist_ok=True)
+    for name, data in files.items():
+        atomic_write(d / name, data)
+
+
+def _batched_model(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any], device: str) -> Any:
+    """The unit's batched agent written into a real SB3 ``SAC`` (trained here, alone, if no batch trained it)."""
+    from safetensors.torch import load_file
+
+    from fsbench.sac.sb3 import to_sb3
+
+    final = store.work_dir(unit) / BATCHED_FINAL
+    if not (final / "agent.json").exists():
+        train_batched(suite.name, [unit.key], str(store.root), None, device)
+    info = json.loads((final / "agent.json").read_text())
+    manifest["training"] = {k: info[k] for k in ("wall_time_s", "resumed_from", "total_timesteps", "seed",
+                                                  "steps_per_s", "batch", "n_updates", "device")}
+    return to_sb3(unit_env_factory(unit)(), info["seed"], _sac_hyper(suite, unit),
+                  load_file(str(final / "agent.safetensors")), info["n_updates"], info["total_timesteps"])
+
+
+def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
+    """The units whose policy is missing, one group per env (each is one batched training task)."""
+    groups: dict[str, list[Unit]] = {}
+    for u in todo:
+        try:
+            m = store.manifest(u)
+        except DataError:
+            m = None
+        if (store.work_dir(u) / BATCHED_FINAL / "agent.json").exists():
+            continue
+        if m and _intact(store, u, m, POLICY) and _intact(store, u, m, POLICY_SB3):
+            continue
+        groups.setdefault(u.env, []).append(u)
+    return list(groups.values())
+
+
+def _train_batched_groups(store: Store, todo: list[Unit], map_units: Callable[..., Any], root_arg: str,
+                          shipped_arg: str | None, device: str, progress: bool) -> dict[str, str]:
+    """Run :func:`train_batched` for every env's group of ``todo``; returns ``{unit: error}`` of failed groups
+    (their units are trained alone by :func:`build_unit`, whose error the build then reports)."""
+    from fsbench.backends import Interrupted
+
+    groups = _batched_groups(store, todo)
+    failed: dict[str, str] = {}
+
+    def on_done(i: int, result: dict[str, dict[str, bytes]] | None, error: str | None) -> None:
+        for u in groups[i]:
+            if result is None:
+                failed[u.key] = error or "the batched SAC task ended without a result"
+            else:
+                adopt_batched(store, u, result[u.key])
+
+    tasks = [(store.suite.name, [u.key for u in g], root_arg, shipped_arg, device) for g in groups]
+    flat = [u for g in groups for u in g]
+    poll = _poller(store, flat, progress)
+
+    def poll_groups(finished: set[int]) -> None:
+        if poll is not None:
+            poll({flat.index(u) for i in finished for u in groups[i]})
+
+    try:
+        map_units(train_batched, tasks, poll_groups, on_done)
+    except Interrupted as exc:  # report units, not groups, to BuildInterrupted
+        raise Interrupted(exc.signal, [todo.index(u) for i in exc.running for u in groups[i]],
+                          [todo.index(u) for i in exc.queued for u in groups[i]]) from exc
+    return failed
+
+
+def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any]) -> Any:
     import torch
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
@@ -209,7 +412,8 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None, shipped_
                      "variant": None if unit.variant is None else unit.variant.to_dict(),
                      "unit_config_hash": suite.unit_config_hash(unit), "unit_config": suite.unit_config(unit), "sac_config": {
                          "algorithm": "stable_baselines3.SAC", "policy": "MlpPolicy",
-                         "total_timesteps": suite.sac.steps_for(unit.env), "kwargs": suite.sac.kwargs}})
+                         "total_timesteps": suite.sac.steps_for(unit.env), "kwargs": suite.sac.kwargs,
+                         "trainer": suite.sac.trainer}})
     manifest.setdefault("versions", package_versions())
 
     if unit.variant is not None and not _intact(store, unit, manifest, VARIANT_XML):
@@ -281,7 +485,10 @@ def _intact(store: Store, unit: Unit, manifest: dict[str, Any], name: str) -> bo
     """Whether ``name`` is recorded in ``manifest``, readable, and matches the recorded sha256."""
     entry = manifest.get("files", {}).get(name)
     path = store.file_path(unit, name)
-    return entry is not None and path is not None and sha256_file(path) == entry["sha256"]
+    try:
+        return entry is not None and path is not None and sha256_file(path) == entry["sha256"]
+    except DataError:  # a FIFO, device or unreadable file in its place: not intact, so the build replaces it
+        return False
 
 
 def _policy_act(store: Store, unit: Unit, suite: Suite, model: Any) -> Callable[[Any], Any]:
@@ -324,6 +531,18 @@ class BuildReport:
     wall_time_s: float
 
 
+class BuildInterrupted(Interrupted):
+    """A build stopped by SIGINT, SIGTERM or SIGHUP: its workers are stopped; ``built`` units are stored,
+    ``in_progress`` ones (``{unit: SAC steps in its last checkpoint}``) resume from their checkpoint,
+    ``queued_units`` were never started."""
+
+    def __init__(self, stopped: Interrupted, store: Store, todo: list[Unit], built: list[str], skipped: list[str]):
+        super().__init__(stopped.signal, stopped.running, stopped.queued)
+        self.built, self.skipped = built, skipped
+        self.in_progress = {todo[i].key: checkpoint_steps(store, todo[i]) for i in stopped.running}
+        self.queued_units = [todo[i].key for i in stopped.queued]
+
+
 def unit_complete(store: Store, unit: Unit, verify: bool = True, skip: tuple[str, ...] = ()) -> bool:
     """Whether every artifact of ``unit`` is recorded, present and (``verify``) matches its sha256.
 
@@ -346,8 +565,11 @@ def unit_complete(store: Store, unit: Unit, verify: bool = True, skip: tuple[str
 
 def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str | None = None,
           root: str | Path | None = None, address: str | None = None, progress: bool = True,
-          units: list[Unit] | None = None, shipped_root: str | Path | None = None) -> BuildReport:
-    """Build every missing artifact of ``suite`` (or of ``--only`` / ``units``); finished ones are reused."""
+          units: list[Unit] | None = None, shipped_root: str | Path | None = None, device: str = "cpu") -> BuildReport:
+    """Build every missing artifact of ``suite`` (or of ``--only`` / ``units``); finished ones are reused.
+
+    With ``[sac] trainer = "batched"`` the missing policies of each env are first trained together, one
+    task per env (on ``device``), then every unit's remaining stages run as usual."""
     store = Store(suite, root, shipped_root)
     units = units if units is not None else suite.select(only)
     todo = [u for u in units if not unit_complete(store, u)]
@@ -355,21 +577,32 @@ def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str |
     t0 = time.time()
     root_arg = str(store.root)
     shipped_arg = None if shipped_root is None else str(shipped_root)
-    if backend == "local":
-        from fsbench.backends import run_local
-
-        results, failed = run_local(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo], workers,
-                                    _poller(store, todo, progress))
-    elif backend == "ray":
-        from fsbench.backends import run_ray
-
-        results, failed = run_ray(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo], workers, address,
-                                  _poller(store, todo, progress))
-    else:
+    if backend not in ("local", "ray"):
         raise FsbenchError(f"unknown backend {backend!r}: choose local or ray")
-    for res in results:
-        adopt(store, res)
-    return BuildReport([r["unit"] for r in results], skipped, {todo[i].key: e for i, e in failed.items()}, time.time() - t0)
+    built: dict[int, str] = {}
+    failed: dict[int, str] = {}
+
+    def on_done(i: int, result: dict[str, Any] | None, error: str | None) -> None:
+        if result is None:
+            failed[i] = error or "the build task ended without a result"
+        else:  # stored as each unit finishes, so a stopped build keeps it
+            adopt(store, result)
+            built[i] = result["unit"]
+
+    if todo:
+        from fsbench.backends import executor
+
+        try:
+            with executor(backend, min(workers, len(todo)), address) as map_units:
+                if suite.sac.trainer == "batched":  # a failed group's units retrain alone below and report
+                    _train_batched_groups(store, todo, map_units, root_arg, shipped_arg, device, progress)
+                map_units(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo],
+                          _poller(store, todo, progress), on_done)
+        except KeyboardInterrupt as exc:
+            stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
+            raise BuildInterrupted(stopped, store, todo, [built[i] for i in sorted(built)], skipped) from exc
+    return BuildReport([built[i] for i in sorted(built)], skipped, {todo[i].key: failed[i] for i in sorted(failed)},
+                       time.time() - t0)
 
 
 def _poller(store: Store, units: list[Unit], enabled: bool) -> Callable[[set[int]], None] | None:

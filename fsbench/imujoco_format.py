@@ -14,9 +14,29 @@ Conventions, as in the release's ``sampler.py`` (``sac-hopper-massdec_25_leggeom
 - ``<variant>`` is the catalog id with underscores for dashes (``massdec_25_leggeom``); import accepts
   either separator.
 - The rows of ``data`` start with the observation (Hopper 11 columns, HalfCheetah and Walker2d 17)
-  and the action (3, 6, 6). Further columns may follow; import ignores them, export writes one more,
-  the reward, so a file fsbench wrote reads in ``sampler.py`` unchanged.
+  and the action (3, 6, 6): ``sampler.py`` reads exactly ``data[:, :obs]`` and ``data[:, obs:obs+act]``.
+  Import accepts rows of obs + act + 0, 1 or 2 columns (:data:`EXTRA_COLUMNS`: nothing, a reward, a
+  reward and a done flag; they are ignored) and refuses any other width: a Walker2d file (23-25
+  columns) misnamed as Hopper (14-16) would otherwise pass as Hopper data. Export writes one extra
+  column, the reward, so a file fsbench wrote reads in ``sampler.py`` unchanged.
 - Rows are ``trajectories x steps`` (100 x 1000 in the release), trajectory after trajectory.
+
+**Untrusted input.** A release directory comes from elsewhere, so import reads it as data only and
+checks everything before writing anything:
+
+- ``.npz``: every member's declared uncompressed size is read from the zip directory and refused above
+  :data:`MAX_NPZ_MEMBER_BYTES` before anything is decompressed (a 1 MB file that inflates to 3 GB is
+  refused without allocating); the ``.npy`` header is read first, so non-real dtypes (complex, object,
+  bool, strings) and wrong widths are refused before the array is; no pickles (``allow_pickle=False``).
+- MJCF: at most :data:`MAX_XML_BYTES`, no ``<include>`` and no ``file=`` attribute (MuJoCo would read
+  those files from this machine), and it must compile on its own with MuJoCo into a model with the
+  env's number of actuators.
+- SB3 zips are never given to SB3's loader, which unpickles: :mod:`fsbench.sb3_zip` reads the weights
+  with ``torch.load(weights_only=True)`` and ``data`` as plain JSON, the actor is rebuilt from the
+  weights (:func:`fsbench.policy.from_sb3_state_dict`), and the stored ``policy_sb3.zip`` is a fresh
+  zip SB3 wrote in this process from those weights, so no byte of the original's pickles is stored or
+  exported (the manifest records the original's sha256 under ``import.files``).
+- Suite names are checked (:func:`fsbench.suite.check_suite_name`) before any path is built from them.
 
 The release records neither rewards nor episode boundaries, so imported :class:`Trajectories` have
 ``rewards`` NaN, ``terminated``/``truncated`` False and ``reset_seeds`` -1 everywhere: they are good
@@ -40,8 +60,18 @@ import numpy as np
 
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
 from fsbench.paths import data_home
-from fsbench.store import POLICY, POLICY_SB3, TRAJECTORIES, VARIANT_XML, Problem, Store, atomic_write, atomic_write_json
-from fsbench.suite import EvalConfig, RolloutConfig, SACConfig, Suite, Unit
+from fsbench.store import (
+    POLICY,
+    POLICY_SB3,
+    TRAJECTORIES,
+    VARIANT_XML,
+    Problem,
+    Store,
+    atomic_write,
+    atomic_write_json,
+    read_regular,
+)
+from fsbench.suite import EvalConfig, RolloutConfig, SACConfig, Suite, Unit, check_suite_name
 from fsbench.trajectories import Trajectories
 from fsbench.variants import ENVS, all_variants, get_variant
 
@@ -56,6 +86,19 @@ DIMS: dict[str, tuple[int, int]] = {"Hopper": (11, 3), "HalfCheetah": (17, 6), "
 
 FILE_ENV: dict[str, str] = {"Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d"}
 """How each env is spelled in the release's file names (lowercase, as in ``sampler.py``)."""
+
+EXTRA_COLUMNS: tuple[int, ...] = (0, 1, 2)
+"""Columns accepted after obs + action: none (the pairs ``sampler.py`` reads), a reward (what export
+writes), a reward and a done flag. Other widths are refused (see the module docstring)."""
+
+MAX_NPZ_MEMBER_BYTES = 1 << 30
+"""Largest declared uncompressed size of an ``.npz`` member (a release file is ~20 MB: 1e5 rows x 25 float64)."""
+
+MAX_XML_BYTES = 4 << 20
+"""Largest MJCF file read (a variant's XML is a few KB)."""
+
+MAX_ZIP_BYTES = 512 << 20
+"""Largest SB3 zip read (a 1e6-step SAC zip is a few MB)."""
 
 SUITE_FILE = "suite.json"
 """The description of an imported suite, at its store root."""
@@ -179,7 +222,11 @@ def _suite_from_json(data: dict[str, Any], path: Path) -> ImportedSuite:
 
 
 def suite_root(name: str, root: str | Path | None = None) -> Path:
-    """Where the store of suite ``name`` lives: ``root`` if given, else ``<data home>/suites/<name>``."""
+    """Where the store of suite ``name`` lives: ``root`` if given, else ``<data home>/suites/<name>``.
+
+    The name is checked first (:func:`~fsbench.suite.check_suite_name`): it becomes a directory name.
+    """
+    check_suite_name(name)
     return Path(root) if root is not None else data_home() / "suites" / name
 
 
@@ -189,9 +236,11 @@ def load_imported_suite(name: str, root: str | Path | None = None) -> ImportedSu
     if not path.exists():
         return None
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(read_regular(path, 16 << 20))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{SUITE_FILE} is not valid JSON ({exc})", path) from exc
+    if not isinstance(data, dict):
+        raise DataError(f"{SUITE_FILE} does not describe an imported suite (not a JSON object)", path)
     suite = _suite_from_json(data, path)
     if suite.name != name:
         raise DataError(f"{SUITE_FILE} describes suite {suite.name!r}, not {name!r}", path)
@@ -239,21 +288,51 @@ def open_store(suite: Suite, root: str | Path | None = None) -> Store:
 # ------------------------------------------------------------------------------------------ import
 
 
-def read_data_file(path: Path, env: str, steps: int = OFFICIAL_STEPS) -> Trajectories:
-    """The trajectories of one release ``.npz`` (see the module docstring for what is unknown)."""
+def _data_header(path: Path, env: str) -> None:
+    """Check the ``.npz`` from its zip directory and its ``data`` array's ``.npy`` header, before any data
+    is decompressed: declared sizes, dtype and width (see the module docstring); DataError naming ``path``."""
+    import zipfile
+
     obs_dim, act_dim = DIMS[env]
+    widths = [obs_dim + act_dim + k for k in EXTRA_COLUMNS]
     try:
-        with np.load(path, allow_pickle=False) as z:
-            if "data" not in z.files:
-                raise DataError(f"{path.name} has no array 'data' (it holds {', '.join(z.files) or 'nothing'})", path)
-            data = z["data"]
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+            for info in infos:
+                if info.file_size > MAX_NPZ_MEMBER_BYTES:
+                    raise DataError(f"{path.name}: member {info.filename} declares {info.file_size} bytes uncompressed, "
+                                    f"more than the {MAX_NPZ_MEMBER_BYTES} fsbench reads (checked before decompressing)",
+                                    path)
+            names = [i.filename for i in infos]
+            if "data.npy" not in names:
+                held = ", ".join(n.removesuffix(".npy") for n in names) or "nothing"
+                raise DataError(f"{path.name} has no array 'data' (it holds {held})", path)
+            with z.open("data.npy") as fh:
+                version = np.lib.format.read_magic(fh)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read_header(fh)  # the header only: no data is read
     except DataError:
         raise
-    except Exception as exc:  # zipfile.BadZipFile, ValueError (pickled object), OSError, EOFError...
+    except Exception as exc:  # zipfile.BadZipFile, a bad .npy header, OSError...
         raise DataError(f"cannot read {path.name} as an .npz file ({type(exc).__name__}: {exc})", path) from exc
-    if data.ndim != 2 or data.shape[1] < obs_dim + act_dim or not np.issubdtype(data.dtype, np.number):
-        raise DataError(f"{path.name}: 'data' has shape {data.shape} ({data.dtype}); a {env} file needs rows of at "
-                        f"least {obs_dim + act_dim} numbers ({obs_dim} obs + {act_dim} action)", path)
+    if dtype.kind not in "fiu":
+        what = "complex numbers" if dtype.kind == "c" else "Python objects (pickled)" if dtype.kind == "O" else "not numbers"
+        raise DataError(f"{path.name}: 'data' holds {dtype} ({what}); it must hold real numbers (float or int)", path)
+    if len(shape) != 2 or shape[1] not in widths:
+        raise DataError(f"{path.name}: 'data' has shape {shape}; a {env} file has rows of {obs_dim} obs + {act_dim} "
+                        f"action columns, optionally followed by a reward and a done flag: "
+                        f"{' or '.join(map(str, widths))} columns", path)
+
+
+def read_data_file(path: Path, env: str, steps: int = OFFICIAL_STEPS) -> Trajectories:
+    """The trajectories of one release ``.npz`` (see the module docstring for what is unknown and refused)."""
+    obs_dim, act_dim = DIMS[env]
+    _data_header(path, env)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = z["data"]
+    except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError, EOFError (truncated member)...
+        raise DataError(f"cannot read {path.name} as an .npz file ({type(exc).__name__}: {exc})", path) from exc
     rows = data.shape[0]
     if rows == 0 or rows % steps:
         raise DataError(f"{path.name}: {rows} rows is not a whole number of {steps}-step trajectories", path)
@@ -268,39 +347,60 @@ def read_data_file(path: Path, env: str, steps: int = OFFICIAL_STEPS) -> Traject
                         np.full(shape, -1, np.int64))
 
 
-def _check_xml(path: Path) -> bytes:
+def _check_xml(path: Path, env: str) -> bytes:
+    """The MJCF's bytes after checking it is self-contained and compiles (see the module docstring)."""
+    import mujoco
+
     try:
-        data = path.read_bytes()
-        ET.fromstring(data)
+        data = read_regular(path, MAX_XML_BYTES)
+        tree = ET.fromstring(data)
     except (OSError, ET.ParseError) as exc:
         raise DataError(f"{path.name} is not a readable MJCF XML file ({exc})", path) from exc
+    for el in tree.iter():
+        if el.tag == "include":
+            raise DataError(f"{path.name} includes {el.get('file')!r}: fsbench imports only self-contained MJCF (an "
+                            "<include> would read a file of this machine)", path)
+        if "file" in el.attrib:
+            raise DataError(f"{path.name}: <{el.tag} file={el.get('file')!r}> reads a file of this machine; fsbench "
+                            "imports only self-contained MJCF", path)
+    try:
+        model = mujoco.MjModel.from_xml_string(data.decode())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path.name} does not compile with MuJoCo ({str(exc).strip().splitlines()[0]})", path) from exc
+    if model.nu != DIMS[env][1]:
+        raise DataError(f"{path.name} compiles to a model with {model.nu} actuators; {env} has {DIMS[env][1]}", path)
     return data
 
 
 def _convert_policy(path: Path, env: str, unit: Unit) -> tuple[bytes, bytes]:
-    """(the zip's bytes, the actor as policy.safetensors bytes); DataError naming the zip if it fails."""
+    """(a rebuilt SB3 zip, the actor as policy.safetensors bytes) of a release zip; DataError naming the zip.
+
+    Nothing of the zip is unpickled and its ``data`` is not stored (see the module docstring).
+    """
     import tempfile
 
-    from fsbench.builder import canonical_safetensors
-    from fsbench.policy import from_sb3_actor, save_weights
+    from fsbench.builder import canonical_safetensors, unit_env_factory
+    from fsbench.policy import from_sb3_state_dict, save_weights
+    from fsbench.sb3_zip import read_sb3_zip, rebuild_sb3_zip
 
-    data = path.read_bytes()
+    hint = "; pass --skip-bad-policies to import the trajectories without it"
+    z = read_sb3_zip(path, read_regular(path, MAX_ZIP_BYTES), hint)
     try:
-        from stable_baselines3 import SAC
-
-        # learning-rate schedules of other SB3 versions may not unpickle; the actor does not need them
-        model = SAC.load(path, device="cpu", custom_objects={"learning_rate": 0.0, "lr_schedule": lambda _: 0.0})
-        net = from_sb3_actor(model.policy.actor)
-    except Exception as exc:
-        raise DataError(f"cannot load {path.name} as an SB3 SAC model ({type(exc).__name__}: {exc}); pass "
-                        f"--skip-bad-policies to import the trajectories without it", path) from exc
+        net = from_sb3_state_dict(z.params["policy"])
+    except ValueError as exc:
+        raise DataError(f"{path.name}: {exc}{hint}", path) from exc
     if (net.obs_dim, net.act_dim) != DIMS[env]:
         raise DataError(f"{path.name}: the policy maps {net.obs_dim} obs to {net.act_dim} actions, {env} has "
                         f"{DIMS[env][0]} and {DIMS[env][1]}", path)
+    try:
+        rebuilt = rebuild_sb3_zip(z, unit_env_factory(unit)(), net.hidden)
+    except Exception as exc:  # weights or settings SB3's SAC does not accept (shapes, unknown policy_kwargs...)
+        raise DataError(f"{path.name}: its weights do not fit an SB3 SAC of {env} ({type(exc).__name__}: "
+                        f"{str(exc).splitlines()[0] if str(exc) else ''}){hint}", path) from exc
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / POLICY
         save_weights(net, out, {"unit": unit.key, "source": path.name})
-        return data, canonical_safetensors(out.read_bytes())
+        return rebuilt, canonical_safetensors(out.read_bytes())
 
 
 @dataclass
@@ -326,6 +426,7 @@ def import_imujoco(src: str | Path, suite_name: str = DEFAULT_SUITE, root: str |
     from fsbench.store import sha256_file
     from fsbench.suite import suite_names
 
+    check_suite_name(suite_name)
     if suite_name in suite_names():
         raise FsbenchError(f"{suite_name!r} is a shipped suite fsbench builds; import into another --suite name "
                            f"(default {DEFAULT_SUITE})")
@@ -348,7 +449,7 @@ def import_imujoco(src: str | Path, suite_name: str = DEFAULT_SUITE, root: str |
         xml_file = xmls.get(unit.key)
         if unit.variant is not None and xml_file is None:
             raise DataError(f"the MJCF of {unit.key} is missing", src / "xml" / f"{file_stem(unit)}.xml")
-        xml_bytes = _check_xml(xml_file) if xml_file is not None and unit.variant is not None else None
+        xml_bytes = _check_xml(xml_file, unit.env) if xml_file is not None and unit.variant is not None else None
         zip_file = zips.get(unit.key)
         policy = None
         if zip_file is not None:
@@ -379,6 +480,8 @@ def import_imujoco(src: str | Path, suite_name: str = DEFAULT_SUITE, root: str |
             "import": {"format": "imujoco-official", "source": str(src),
                        "files": {str(p.relative_to(src)): sha256_file(p) for p in (path, xml_file, zip_file) if p},
                        "policy": policy is not None,
+                       "policy_sb3": "rebuilt by fsbench from the release zip's weights; its pickled entries were "
+                                     "never read" if policy is not None else None,
                        "note": "the release records no rewards and no episode boundaries: rewards are NaN, "
                                "terminated/truncated False, reset_seeds -1"},
             "rollouts": {"trajectories": len(traj), "steps": traj.steps, "mean_return": None, "deterministic": True},

@@ -14,6 +14,10 @@ Aggregation choices, so the numbers can be checked by hand:
   the mean and population std of those across seeds, which is the run-to-run noise a gate must allow.
 * A method recorded with more than one configuration is shown once per configuration, labelled
   ``method@<first 8 digits of the config hash>``; with a single configuration the label is the name.
+* Below the mean ± std tables, each section shows the mean and the IQM with 95 % bootstrap intervals
+  (:mod:`fsbench.stats`: variant-stratified, seeds then query trajectories resampled, fixed seed). The
+  overall section's intervals are of the *normalised* query loss (MSE / zero-action MSE), which, unlike
+  the pooled raw MSE above it, does not let the env with the largest losses dominate.
 """
 
 from __future__ import annotations
@@ -191,6 +195,68 @@ def _section(rows: Sequence[dict[str, Any]], env: str, level: int = 2) -> str:
     return "\n\n".join(parts)
 
 
+def format_interval(value: float, low: float, high: float, digits: int = SIGNIFICANT_DIGITS) -> str:
+    """``"value [low, high]"`` with ``digits`` significant digits in the value, the bounds to the same place."""
+    text = format_entry(value, 0.0, 0, digits)
+    decimals = len(text.split(" ")[0].partition(".")[2])
+    return f"{value:.{decimals}f} [{low:.{decimals}f}, {high:.{decimals}f}]"
+
+
+CI_TITLES: dict[str, str] = {
+    "query_loss": "Query loss",
+    "normalized_query_loss": "Normalised query loss (MSE / zero-action MSE on the same query; 1 = predicting zeros)",
+    "normalized_return": "Normalised return ((R - R_random) / (R_target - R_random), D4RL's; higher is better)",
+}
+
+
+def ci_table(estimates: Sequence[Any], metric: str, statistic: str) -> str:
+    """A github table of :class:`fsbench.stats.Estimate` values: one row per method, one column per shot count."""
+    chosen = [e for e in estimates if e.metric == metric and e.statistic == statistic]
+    shots = sorted({e.shots for e in chosen})
+    methods = sorted({e.method for e in chosen})
+    entry = {(e.method, e.shots): format_interval(e.value, e.low, e.high) for e in chosen}
+    body = [[m, *(entry.get((m, s), "—") for s in shots)] for m in methods]
+    return tabulate(
+        body, headers=["method", *(_shots_header(s) for s in shots)], tablefmt="github", disable_numparse=True
+    )
+
+
+def ci_sections(cells: Iterable[CellResult], metrics: Sequence[str] = ("query_loss", "normalized_query_loss"),
+                **bootstrap: Any) -> dict[str, str]:
+    """Per env and ``overall``: Markdown tables of the mean and the IQM with 95 % bootstrap CIs.
+
+    Per env the raw ``metrics`` are shown as given; overall only the poolable ones (normalised). A
+    missing normalised score (cells recorded before schema 2) is said, not silently left out.
+    ``bootstrap`` goes to :class:`fsbench.stats.Bootstrap` (``reps``, ``seed``).
+    """
+    from fsbench.stats import POOLABLE, Bootstrap
+
+    boot = Bootstrap(list(cells), **bootstrap)
+    if not boot.labels:
+        return {}
+    out: dict[str, str] = {}
+    for env in [*boot.envs, OVERALL]:
+        shown = [m for m in metrics if (m in POOLABLE) == (env == OVERALL)]
+        parts = []
+        for metric in shown:
+            found = [e for label in boot.labels for k in boot.shots for stat in ("mean", "iqm")
+                     if (e := boot.estimate(label, k, metric, stat, env)) is not None]
+            if not found:
+                if env == OVERALL:
+                    parts.append(f"{CI_TITLES[metric]}: not available (cells without zero-action losses, "
+                                 "recorded before results schema 2; rerun them to get it).")
+                continue
+            level = "seeds and query trajectories" if all(e.level == "seeds+trajectories" for e in found) else (
+                "seeds only where cells lack per-trajectory losses")
+            for stat, name in (("mean", "Mean"), ("iqm", "IQM")):
+                parts.append(f"{CI_TITLES[metric]}, {name} [95 % bootstrap CI] (variants fixed; resampled: {level}; "
+                             f"{boot.reps} replicates, seed {boot.seed}):")
+                parts.append(ci_table(found, metric, stat))
+        if parts:
+            out[env] = "\n\n".join(parts)
+    return out
+
+
 def _preamble(title: str, header_lines: Sequence[str], cells: Sequence[CellResult]) -> list[str]:
     parts = [f"# {title}", GENERATED_NOTE]
     if header_lines:
@@ -201,15 +267,21 @@ def _preamble(title: str, header_lines: Sequence[str], cells: Sequence[CellResul
     return parts
 
 
-def render_markdown(cells: Iterable[CellResult], title: str | None = None, header_lines: Sequence[str] = ()) -> str:
-    """The whole leaderboard as Markdown: a header, one section per env, then the overall section."""
+def render_markdown(cells: Iterable[CellResult], title: str | None = None, header_lines: Sequence[str] = (),
+                    intervals: bool = False, ci: dict[str, str] | None = None) -> str:
+    """The whole leaderboard as Markdown: a header, one section per env, then the overall section.
+
+    ``intervals`` adds the bootstrap CI tables (:func:`ci_sections`; ``fsbench leaderboard`` and the
+    written leaderboards have them, the quick tables of ``fsbench run`` and the pytest plugin do not);
+    ``ci`` passes them in when the caller already computed them."""
     cells = list(cells)
     rows = aggregate(cells)
     parts = _preamble(title or "fsbench leaderboard", header_lines, cells)
     envs = _env_order(r["env"] for r in rows)
     if not envs:
         parts.append("No finished cells.")
-    parts.extend(_section(rows, env) for env in envs)
+    ci = (ci_sections(cells) if intervals else {}) if ci is None else ci
+    parts.extend("\n\n".join([_section(rows, env), *([ci[env]] if env in ci else [])]) for env in envs)
     return "\n\n".join(parts) + "\n"
 
 
@@ -280,24 +352,33 @@ def write_leaderboards(cells: Iterable[CellResult], out_dir: str | PathLike[str]
     ``scores.json`` is ``{"header": [...], "scores": reference_scores(cells)}``; read it back with
     :func:`load_reference_scores`. Returns the written paths.
     """
-    cells = list(cells)
+    out = Path(out_dir)
+    try:
+        return _write_leaderboards(list(cells), out, header_lines)
+    except OSError as exc:  # read-only, a file where a directory should be, disk full: one line, no traceback
+        where = exc.filename or out
+        raise DataError(f"cannot write the leaderboard to {out} ({exc.strerror or exc}); make {where} writable, "
+                        "or pass another --write DIR", where) from exc
 
+
+def _write_leaderboards(cells: list[CellResult], out: Path, header_lines: HeaderLines) -> list[Path]:
     def header(shown: Sequence[CellResult]) -> list[str]:
         return list(header_lines(shown) if callable(header_lines) else header_lines)
 
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = aggregate(cells)
+    ci = ci_sections(cells)
     written: list[Path] = []
     for env in _env_order(r["env"] for r in rows):
         title = "fsbench leaderboard: overall" if env == OVERALL else f"fsbench leaderboard: {env}"
         shown = cells if env == OVERALL else [c for c in cells if c.key.env == env]
-        text = "\n\n".join([*_preamble(title, header(shown), shown), _section(rows, env)]) + "\n"
+        text = "\n\n".join([*_preamble(title, header(shown), shown), _section(rows, env),
+                             *([ci[env]] if env in ci else [])]) + "\n"
         path = out / (OVERALL_FILE if env == OVERALL else f"{env}.md")
         path.write_text(text)
         written.append(path)
     readme = out / "README.md"
-    readme.write_text(render_markdown(cells, header_lines=header(cells)))
+    readme.write_text(render_markdown(cells, header_lines=header(cells), ci=ci))
     written.append(readme)
     scores = out / SCORES_FILE
     scores.write_text(json.dumps({"header": header(cells), "scores": reference_scores(cells)}, indent=2) + "\n")

@@ -18,7 +18,8 @@ each task, so state left over by one task cannot reach the next. Methods are fou
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import math
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar, Protocol, runtime_checkable
@@ -125,8 +126,173 @@ class Method(Protocol):
         ...
 
 
+@runtime_checkable
+class StatefulMethod(Method, Protocol):
+    """Optional extension of :class:`Method`: a pretrained state made of tensors only.
+
+    A method with both methods is cached after pretraining as safetensors (no unpickling when it is
+    read back, see :mod:`fsbench.pretrain_cache`): the runner builds a fresh instance of the
+    *registered* method with the same config (``cls(config)``), then calls ``load_state_dict`` with
+    the tensors ``state_dict`` returned, on the device pretraining ran on. The restored method must
+    adapt and predict exactly like the pretrained one (``fsbench.testing.check_state_dict`` checks it).
+    Methods without them are cached as a checksummed pickle.
+    """
+
+    def state_dict(self) -> dict[str, Any]:
+        """The pretrained state as ``{name: torch.Tensor}`` (what ``adapt`` and ``predict`` need)."""
+        ...
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore the state ``state_dict`` returned, on a fresh instance built with the same config."""
+
+
+def has_state_dict(method: Any) -> bool:
+    """Whether ``method`` implements :class:`StatefulMethod` (both ``state_dict`` and ``load_state_dict``)."""
+    return callable(getattr(method, "state_dict", None)) and callable(getattr(method, "load_state_dict", None))
+
+
+@runtime_checkable
+class BatchAdaptable(Method, Protocol):
+    """Optional extension of :class:`Method`: adapt and predict many tasks at once.
+
+    A grid adapts the same pretrained method on thousands of supports with the same shapes; done
+    together (stacked parameters, one kernel per layer for all tasks) that runs several times faster.
+    Both are classmethods over a batch of *instances*: the caller deep-copies the pretrained method
+    once per task, exactly as for ``adapt``, and hands the copies over, so no state can pass from
+    one task to another and ``adapt`` stays the reference. The contract:
+
+    - ``cls.adapt_batch(methods, supports)`` leaves every ``methods[i]`` as ``methods[i].adapt(supports[i])``
+      would (same parameters; bitwise, or to float rounding where the batched kernels round
+      differently), for supports of any sizes (one batch may mix K = 1 and K = 50).
+    - ``cls.predict_batch(methods, obs)`` returns ``[methods[i].predict(obs[i]) ...]`` (queries of any lengths).
+    - Every method in a batch is a copy of one pretrained method with one config; a method that
+      cannot batch a given set raises ``ValueError`` and the caller adapts one task at a time.
+
+    :func:`fsbench.batched.adapt_many` / :func:`fsbench.batched.predict_many` dispatch to these when
+    a class has both, and to ``adapt`` / ``predict`` otherwise.
+    """
+
+    @classmethod
+    def adapt_batch(cls, methods: Sequence[Any], supports: Sequence[Support]) -> None:
+        """Adapt ``methods[i]`` (a fresh copy of the pretrained method) on ``supports[i]``, in place."""
+
+    @classmethod
+    def predict_batch(cls, methods: Sequence[Any], obs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """``methods[i].predict(obs[i])`` for every ``i``."""
+        ...
+
+
+# ------------------------------------------------------------------------------------------ config ranges
+
+RANGE = "range"
+"""The ``dataclasses.field`` metadata key holding a field's :class:`Range` (see :func:`ranged`)."""
+
+
+@dataclass(frozen=True)
+class Range:
+    """The values a hyperparameter may take: bounds (each inclusive or exclusive) and/or a set of choices.
+
+    A numeric value with bounds must also be finite (a NaN compares false with everything, and an
+    infinite learning rate is no setting). Tuple-valued fields (lr milestones) have every element checked.
+    """
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    choices: tuple[Any, ...] | None = None
+
+    def allows(self, value: Any) -> bool:
+        """Whether ``value`` (every element, for a tuple or list) lies in the range."""
+        if isinstance(value, tuple | list):
+            return all(self._allows(v) for v in value)
+        return self._allows(value)
+
+    def _allows(self, v: Any) -> bool:
+        if self.choices is not None:
+            return v in self.choices
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            return False
+        return ((self.ge is None or v >= self.ge) and (self.gt is None or v > self.gt)
+                and (self.le is None or v <= self.le) and (self.lt is None or v < self.lt))
+
+    def describe(self) -> str:
+        """The allowed values in words: ``>= 1, finite``, ``> 0, finite``, ``in [0, 1]``, ``one of 'glorot', 'base'``."""
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        low = (f"{self.ge:g}", "[") if self.ge is not None else (f"{self.gt:g}", "(") if self.gt is not None else None
+        high = (f"{self.le:g}", "]") if self.le is not None else (f"{self.lt:g}", ")") if self.lt is not None else None
+        if low and high:
+            return f"in {low[1]}{low[0]}, {high[0]}{high[1]}"
+        if low:
+            return f"{'>=' if low[1] == '[' else '>'} {low[0]}, finite"
+        if high:
+            return f"{'<=' if high[1] == ']' else '<'} {high[0]}, finite"
+        return "a finite number"
+
+
+def ranged(default: Any, *, ge: float | None = None, gt: float | None = None, le: float | None = None,
+           lt: float | None = None, choices: Sequence[Any] | None = None) -> Any:
+    """A Config field with a declared range for :func:`check_config`, e.g. ``epochs: int = ranged(20, ge=0)``.
+
+    The same as ``dataclasses.field(default=default, metadata={"range": Range(...)})``; a field's
+    attribute docstring still goes on the line after it.
+    """
+    return field(default=default, metadata={RANGE: Range(ge, gt, le, lt, None if choices is None else tuple(choices))})
+
+
+class ConfigRangeError(ValueError):
+    """A hyperparameter outside the range its Config declares; names the key, value and allowed range."""
+
+    def __init__(self, config: str, key: str, value: Any, allowed: str):
+        self.config, self.key, self.value, self.allowed = config, key, value, allowed
+        each = "each element " if isinstance(value, tuple | list) else ""
+        super().__init__(f"{config}.{key}={value!r} is out of range (allowed: {each}{allowed})")
+
+
+def check_config(config: Any) -> None:
+    """Check every field of a Config dataclass instance against its declared :class:`Range`.
+
+    Call it from the Config's ``__post_init__`` (``def __post_init__(self): check_config(self)``) so
+    a bad value is refused when the config is built, before any cell runs; the harness also calls it
+    on every config it builds (:func:`method_config`). Raises :class:`ConfigRangeError`.
+    """
+    import dataclasses
+
+    for f in dataclasses.fields(config):
+        bounds = f.metadata.get(RANGE)
+        if bounds is not None and not bounds.allows(getattr(config, f.name)):
+            raise ConfigRangeError(type(config).__qualname__, f.name, getattr(config, f.name), bounds.describe())
+
+
+# ------------------------------------------------------------------------------------------ actions
+
+ACTION_ATOL = 1e-6
+"""Tolerance on the action-space bounds: float32 rounding of a squashed action, nothing more."""
+
+
+def action_range_problem(actions: np.ndarray, action_space: gym.spaces.Box) -> str | None:
+    """Why ``actions`` are not valid actions of ``action_space`` (non-finite, or outside its bounds by
+    more than :data:`ACTION_ATOL`), or ``None``. The runner fails a cell on it; an env would clip
+    out-of-range actions, so scoring them would report a loss the policy does not have."""
+    a = np.asarray(actions, np.float64)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        return f"predict returned {int(bad.sum())} non-finite values"
+    low, high = np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64)
+    outside = (a < low - ACTION_ATOL) | (a > high + ACTION_ATOL)
+    if outside.any():
+        return (f"predict returned {int(outside.sum())} of {a.size} action values outside the action space "
+                f"[{low.min():g}, {high.max():g}] (range [{a.min():.4g}, {a.max():.4g}]); squash with tanh or clip")
+    return None
+
+
 def method_config(cls: type, overrides: Mapping[str, Any] | None = None) -> Any:
-    """Build ``cls.Config`` with ``overrides`` (strings are converted to the field's type)."""
+    """Build ``cls.Config`` with ``overrides`` (strings are converted to the field's type).
+
+    The result is checked with :func:`check_config` even when the Config has no ``__post_init__`` that
+    does it, so a declared range is enforced for every config the harness builds.
+    """
     import dataclasses
 
     from fsbench.errors import UnknownNameError
@@ -140,7 +306,9 @@ def method_config(cls: type, overrides: Mapping[str, Any] | None = None) -> Any:
         if key not in fields:
             raise UnknownNameError(f"{cls.__name__} config key", key, fields)
         values[key] = _convert(raw, fields[key], config_cls)
-    return config_cls(**values)
+    config = config_cls(**values)
+    check_config(config)
+    return config
 
 
 def _convert(raw: Any, f: Any, config_cls: type) -> Any:

@@ -8,8 +8,9 @@ from the base policy. Weights are stored as safetensors: loading them never unpi
 
 from __future__ import annotations
 
+import itertools
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,40 @@ def from_sb3_actor(actor: Any) -> PolicyNetwork:
         for dst, src in zip(net.linear_layers(), [*linears, actor.mu], strict=True):
             dst.weight.copy_(src.weight)
             dst.bias.copy_(src.bias)
+    return net.float()
+
+
+def from_sb3_state_dict(state: Mapping[str, torch.Tensor]) -> PolicyNetwork:
+    """The actor of an SB3 SAC ``MlpPolicy`` state dict (``policy.pth`` of an SB3 zip) as a :class:`PolicyNetwork`.
+
+    Reads only tensors (``actor.latent_pi.<2i>.weight/bias``, ``actor.mu.weight/bias``), so a zip from
+    elsewhere is turned into a policy without SB3's loader, which unpickles. The layer sizes come from
+    the weights' shapes; anything but Linear/ReLU pairs and a Linear ``mu`` (e.g. ``clip_mean``'s
+    Hardtanh) raises ``ValueError`` naming the keys found.
+    """
+    prefix = "actor.latent_pi."
+    indices = sorted({int(k[len(prefix):].split(".")[0]) for k in state
+                      if k.startswith(prefix) and k[len(prefix):].split(".")[0].isdigit()})
+    found = sorted(k for k in state if k.startswith("actor.") and not k.startswith("actor.log_std"))
+    expected = sorted([f"{prefix}{i}.{p}" for i in indices for p in ("weight", "bias")] + ["actor.mu.weight", "actor.mu.bias"])
+    if not indices or indices != list(range(0, 2 * len(indices), 2)) or found != expected:
+        raise ValueError(f"not the actor of an SB3 SAC MlpPolicy (Linear/ReLU layers and a Linear mu); actor keys: "
+                         f"{', '.join(found) or 'none'}")
+    weights = [state[f"{prefix}{i}.weight"] for i in indices] + [state["actor.mu.weight"]]
+    biases = [state[f"{prefix}{i}.bias"] for i in indices] + [state["actor.mu.bias"]]
+    for w, b in zip(weights, biases, strict=True):
+        if not (isinstance(w, torch.Tensor) and isinstance(b, torch.Tensor)) or w.ndim != 2 or b.shape != (w.shape[0],):
+            raise ValueError("the actor's weights are not a chain of matrices and bias vectors")
+        if not (w.is_floating_point() and torch.isfinite(w).all() and torch.isfinite(b).all()):
+            raise ValueError("the actor's weights are not finite real numbers")
+    for prev, w in itertools.pairwise(weights):
+        if w.shape[1] != prev.shape[0]:
+            raise ValueError(f"the actor's layer shapes do not chain ({tuple(prev.shape)} then {tuple(w.shape)})")
+    net = PolicyNetwork(weights[0].shape[1], weights[-1].shape[0], [w.shape[0] for w in weights[:-1]])
+    with torch.no_grad():
+        for layer, w, b in zip(net.linear_layers(), weights, biases, strict=True):
+            layer.weight.copy_(w)
+            layer.bias.copy_(b)
     return net.float()
 
 

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import pickle
 import shlex
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -276,9 +275,9 @@ class FsbenchSession:
         """See ``fsbench_task`` in the module docstring."""
         import torch
 
+        from fsbench import pretrain_cache
         from fsbench.results import CellKey, CellResult
         from fsbench.runner import RunConfig, evaluate_task, plan, pretrain_method, pretrain_task, worker_torch_settings
-        from fsbench.store import atomic_write
         from fsbench.suite import Unit
 
         suite = self.suite
@@ -298,7 +297,7 @@ class FsbenchSession:
         cache = self.cache_dir / r.label / f"{job.cache_name(manifest_hash, device)}.pkl"
         threads = torch.get_num_threads()  # the runner's tasks pin torch to one thread; give the rest back
         try:
-            if not cache.exists():
+            if not pretrain_cache.usable(cache, name=job.method, config_hash=job.config_hash):
                 cache.parent.mkdir(parents=True, exist_ok=True)
                 if r.registered:
                     pretrain_task(job, suite.name, self.root, r.overrides, device, str(cache))
@@ -307,7 +306,8 @@ class FsbenchSession:
                     cache_dir = cache.with_suffix(".d")
                     cache_dir.mkdir(parents=True, exist_ok=True)
                     method_obj = pretrain_method(r.cls(r.config), job, self.store, device, cache_dir)
-                    atomic_write(cache, pickle.dumps(method_obj))
+                    # not in the registry, so it cannot be rebuilt from a state dict: a checksummed pickle
+                    pretrain_cache.save(cache, method_obj, name=job.method, config_hash=job.config_hash, device=device)
             (row,) = evaluate_task(job, key, [shots], suite.name, self.root, str(cache), episodes)
         finally:
             torch.set_num_threads(threads)

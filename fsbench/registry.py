@@ -221,10 +221,14 @@ def protocol_problems(cls: Any) -> list[str]:
     elif not (isinstance(config, type) and dataclasses.is_dataclass(config)):
         problems.append(f"'Config' must be a dataclass, got {config!r}")
     else:
+        from fsbench.method import ConfigRangeError, check_config
+
         try:
-            config()
+            check_config(config())
         except TypeError as exc:
             problems.append(f"'Config()' must work without arguments (every field needs a default): {exc}")
+        except ConfigRangeError as exc:
+            problems.append(f"a default of 'Config' is outside its declared range: {exc}")
     uses_folds = getattr(cls, "uses_folds", None)
     if not isinstance(uses_folds, bool):
         problems.append(f"'uses_folds' must be a bool class attribute, got {uses_folds!r}")
@@ -269,7 +273,7 @@ def instantiate(name: str, overrides: Mapping[str, str] | None = None) -> tuple[
     ``config`` is ``cls.Config`` with ``overrides`` (``KEY=VALUE`` strings converted to each field's
     type, see :func:`fsbench.method.method_config`); see :func:`config_hash` for the hash.
     """
-    from fsbench.method import method_config
+    from fsbench.method import ConfigRangeError, method_config
 
     entry = get_method(name)
     cls = load_method(name)
@@ -278,6 +282,13 @@ def instantiate(name: str, overrides: Mapping[str, str] | None = None) -> tuple[
     except UnknownNameError as exc:
         raise UnknownNameError(f"config key of method {name!r}", exc.name, exc.choices,
                                f"fsbench methods show {name}") from exc
+    except ConfigRangeError as exc:
+        # Checked here, up front: a bad value would otherwise fail (or silently mis-score) every cell.
+        given = (overrides or {}).get(exc.key)
+        if given is None:
+            raise MethodConfigError(f"method {name!r} has an invalid default config: {exc}") from exc
+        raise MethodConfigError(f"invalid value {given!r} for config key {exc.key!r} of method {name!r}: out of "
+                                f"range, allowed {exc.allowed} (see `fsbench methods show {name}`)") from exc
     except (ValueError, TypeError) as exc:
         raise _config_error(name, cls, overrides or {}, exc) from exc
     return cls(config), config, config_hash(name, entry, config)

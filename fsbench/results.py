@@ -21,8 +21,12 @@ from typing import Any, Literal, Self
 
 from fsbench.errors import DataError
 
-SCHEMA_VERSION = 1
-"""``PRAGMA user_version`` of the schema this module writes; bump it and add a migration on change."""
+SCHEMA_VERSION = 2
+"""``PRAGMA user_version`` of the schema this module writes; bump it and add a migration on change.
+
+Version 2 added, per cell, the zero-action loss, the random-policy return and the per-trajectory
+query losses (:data:`DETAIL_FIELDS`); a version-1 store is upgraded in place when opened (its old
+cells simply have none of them, and :mod:`fsbench.stats` falls back to cell-level statistics)."""
 
 APPLICATION_ID = 0x46534248  # "FSBH"
 """``PRAGMA application_id`` marking a SQLite file as an fsbench results store."""
@@ -35,6 +39,10 @@ STATUSES: tuple[str, ...] = ("ok", "error")
 
 KEY_FIELDS: tuple[str, ...] = ("method", "suite", "env", "fold", "variant", "shots", "seed")
 METRIC_FIELDS: tuple[str, ...] = ("query_loss", "adapt_time_s", "reward", "target_reward", "normalized_reward")
+DETAIL_FIELDS: tuple[str, ...] = ("zero_action_loss", "random_reward", "trajectory_losses", "trajectory_zero_losses")
+"""Schema-2 columns: what normalised scores and trajectory-level statistics need (see :class:`CellResult`)."""
+LIST_FIELDS: tuple[str, ...] = ("trajectory_losses", "trajectory_zero_losses")
+"""Detail fields holding one float per query trajectory, stored as a JSON array."""
 
 
 def utc_now() -> str:
@@ -112,10 +120,38 @@ class CellResult:
     started_at: str | None = None
     finished_at: str | None = None
     config_hash: str | None = None
+    zero_action_loss: float | None = None
+    """MSE of the zero-action predictor on the same query: the floor :attr:`normalized_query_loss` divides by."""
+    random_reward: float | None = None
+    """Mean return of a uniform-random policy on the same reward blocks and reset seeds as ``reward``."""
+    trajectory_losses: tuple[float, ...] | None = None
+    """The query loss of each query trajectory (MSE over its steps and action dims), in ascending
+    trajectory index order; ``query_loss`` is their mean. ``None`` for cells written before schema 2."""
+    trajectory_zero_losses: tuple[float, ...] | None = None
+    """The zero-action loss of each query trajectory, aligned with ``trajectory_losses``."""
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, not {self.status!r}")
+        for name in LIST_FIELDS:
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, tuple):  # lists would make the frozen cell unhashable
+                object.__setattr__(self, name, tuple(float(v) for v in value))
+
+    @property
+    def normalized_query_loss(self) -> float | None:
+        """``query_loss / zero_action_loss``: 1 is the trivial zero-action predictor, 0 a perfect imitation."""
+        if self.query_loss is None or not self.zero_action_loss:
+            return None
+        return self.query_loss / self.zero_action_loss
+
+    @property
+    def normalized_return(self) -> float | None:
+        """D4RL's ``(reward - random_reward) / (target_reward - random_reward)``: 0 random, 1 the target."""
+        if self.reward is None or self.target_reward is None or self.random_reward is None:
+            return None
+        span = self.target_reward - self.random_reward
+        return (self.reward - self.random_reward) / span if span else None
 
     def to_dict(self) -> dict[str, Any]:
         """A flat dict: the key fields, then status, metrics, error, run id, timestamps and config hash."""
@@ -137,6 +173,12 @@ class CellResult:
             value = data.get(name)
             return None if value is None or value == "" else str(value)
 
+        def _floats(name: str) -> tuple[float, ...] | None:
+            value = data.get(name)
+            if value is None or value == "":
+                return None
+            return tuple(float(v) for v in (json.loads(value) if isinstance(value, str) else value))
+
         status = str(data["status"])
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, not {status!r}")
@@ -153,6 +195,10 @@ class CellResult:
             started_at=_str("started_at"),
             finished_at=_str("finished_at"),
             config_hash=_str("config_hash"),
+            zero_action_loss=_float("zero_action_loss"),
+            random_reward=_float("random_reward"),
+            trajectory_losses=_floats("trajectory_losses"),
+            trajectory_zero_losses=_floats("trajectory_zero_losses"),
         )
 
 
@@ -248,6 +294,10 @@ CREATE TABLE cells (
     run_id            TEXT NOT NULL REFERENCES runs(run_id),
     started_at        TEXT,
     finished_at       TEXT,
+    zero_action_loss  REAL,
+    random_reward     REAL,
+    trajectory_losses TEXT,
+    trajectory_zero_losses TEXT,
     UNIQUE (method, suite, env, fold, variant, shots, seed, config_hash)
 );
 CREATE INDEX cells_by_method ON cells (method, config_hash, status);
@@ -262,12 +312,48 @@ _CELL_COLUMNS: tuple[str, ...] = (
     "run_id",
     "started_at",
     "finished_at",
+    *DETAIL_FIELDS,
 )
 _RUN_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(RunRecord))
 _EXPORT_RUN_COLUMNS: tuple[str, ...] = tuple(
     c for c in _RUN_COLUMNS if c not in ("run_id", "method", "config_hash", "suite")
 )
 """Run columns joined into each exported cell row (the rest already are cell columns), prefixed ``run_``."""
+_MIGRATIONS: dict[int, tuple[str, ...]] = {
+    1: (
+        "ALTER TABLE cells ADD COLUMN zero_action_loss REAL",
+        "ALTER TABLE cells ADD COLUMN random_reward REAL",
+        "ALTER TABLE cells ADD COLUMN trajectory_losses TEXT",
+        "ALTER TABLE cells ADD COLUMN trajectory_zero_losses TEXT",
+    ),
+}
+"""Statements that take a store from version ``v`` to ``v + 1`` (adding columns only: old rows stay as they are)."""
+
+
+_ELSEWHERE = "pass another --results PATH"
+_CORRUPT_FIX = ("restore it from a backup, or move it away and rerun (a new store recomputes the cells); "
+                "`sqlite3 FILE .recover` may save what is left")
+
+
+def sqlite_error(exc: sqlite3.Error, path: Path) -> DataError:
+    """A one-line :class:`~fsbench.errors.DataError` for an SQLite failure on the store at ``path``:
+    what is wrong with the file and how to fix it, told apart by SQLite's message."""
+    text = " ".join(str(exc).split())
+    low = text.lower()
+    if "not a database" in low or "encrypted" in low:
+        return DataError(f"not an fsbench results database ({text}); {_ELSEWHERE}, or move the file away", path)
+    if "malformed" in low or "corrupt" in low:
+        return DataError(f"the results database is corrupt ({text}); {_CORRUPT_FIX}", path)
+    if "readonly" in low or "read-only" in low or "unable to open" in low or "permission" in low:
+        return DataError(f"cannot write the results store ({text}): SQLite needs write access to the file and to its "
+                         f"directory, also to read it (WAL mode keeps -wal and -shm files next to it); make them "
+                         f"writable or {_ELSEWHERE}", path)
+    if "locked" in low or "busy" in low:
+        return DataError(f"the results store is locked by another process ({text}, waited {BUSY_TIMEOUT_MS // 1000} s); "
+                         f"let it finish, or {_ELSEWHERE}", path)
+    if "disk" in low or "full" in low:
+        return DataError(f"could not write the results store ({text}); free disk space or {_ELSEWHERE}", path)
+    return DataError(f"results database error ({text})", path)
 
 
 class ResultsStore:
@@ -288,20 +374,26 @@ class ResultsStore:
         self.path = Path(path)
         if not create and not self.path.is_file():
             raise DataError("results file not found", self.path)
+        if self.path.is_dir():
+            raise DataError(f"the results store is a directory; {_ELSEWHERE}", self.path)
         if self.path.parent and not self.path.parent.exists():
             if not create:
                 raise DataError("results file not found", self.path)
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise DataError(f"cannot create the results directory {self.path.parent} ({exc.strerror or exc}); "
+                                f"{_ELSEWHERE}", self.path) from exc
         try:
             self._conn = sqlite3.connect(self.path, timeout=BUSY_TIMEOUT_MS / 1000, isolation_level=None)
         except sqlite3.Error as exc:
-            raise DataError(f"cannot open results database: {exc}", self.path) from exc
+            raise sqlite_error(exc, self.path) from exc
         self._conn.row_factory = sqlite3.Row
         try:
             self._setup(create)
         except sqlite3.DatabaseError as exc:
             self._conn.close()
-            raise DataError(f"not an fsbench results database ({exc})", self.path) from exc
+            raise sqlite_error(exc, self.path) from exc
         except DataError:
             self._conn.close()
             raise
@@ -333,17 +425,40 @@ class ResultsStore:
                     app_id, version = APPLICATION_ID, SCHEMA_VERSION
         if app_id != APPLICATION_ID:
             raise DataError("not an fsbench results database (wrong application id)", self.path)
+        # A damaged page would otherwise surface as a traceback in the middle of a run or a leaderboard.
+        problems = [str(r[0]) for r in conn.execute("PRAGMA quick_check").fetchall()]
+        if problems != ["ok"]:
+            raise DataError(f"the results database is corrupt ({' '.join(problems[0].split())}); {_CORRUPT_FIX}",
+                            self.path)
         if version > SCHEMA_VERSION:
             raise DataError(
                 f"results database has schema version {version}, this fsbench reads up to {SCHEMA_VERSION}; "
                 "upgrade fsbench",
                 self.path,
             )
-        # version < SCHEMA_VERSION: migrations go here when the schema changes.
+        if version < SCHEMA_VERSION:
+            self._migrate(version)
         if conn.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
             conn.execute("PRAGMA journal_mode = WAL")
         conn.execute("PRAGMA synchronous = NORMAL")
         conn.execute("PRAGMA foreign_keys = ON")
+
+    def _migrate(self, version: int) -> None:
+        """Upgrade an older store in place, in one transaction (another process may be doing the same)."""
+        try:
+            with self._write() as conn:
+                version = self._ids()[1]
+                while version < SCHEMA_VERSION:
+                    for statement in _MIGRATIONS[version]:
+                        conn.execute(statement)
+                    version += 1
+                conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except (sqlite3.OperationalError, DataError) as exc:  # _write turns SQLite's errors into DataError
+            raise DataError(
+                f"results database has schema version {version} and could not be upgraded to {SCHEMA_VERSION} "
+                f"in place ({exc.__cause__ or exc}); copy it to a writable place and open the copy",
+                self.path,
+            ) from exc
 
     def _ids(self) -> tuple[int, int]:
         app_id = int(self._conn.execute("PRAGMA application_id").fetchone()[0])
@@ -357,14 +472,19 @@ class ResultsStore:
     def _write(self) -> Iterator[sqlite3.Connection]:
         """One write transaction: committed whole on success, rolled back on any exception."""
         conn = self._conn
-        conn.execute("BEGIN IMMEDIATE")
         try:
-            yield conn
-        except BaseException:
-            if conn.in_transaction:
-                conn.execute("ROLLBACK")
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+            except BaseException:
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
+        except sqlite3.IntegrityError:  # a constraint the caller turns into its own error
             raise
-        conn.execute("COMMIT")
+        except sqlite3.DatabaseError as exc:  # read-only, corrupt, locked, disk full: name the file and the fix
+            raise sqlite_error(exc, self.path) from exc
 
     def close(self) -> None:
         """Close the connection (idempotent)."""
@@ -442,6 +562,9 @@ class ResultsStore:
             chash = result.config_hash if result.config_hash is not None else run["config_hash"]
             row = result.to_dict()
             row["config_hash"] = chash
+            for name in LIST_FIELDS:
+                if row[name] is not None:
+                    row[name] = json.dumps(list(row[name]))
             cols = ", ".join(_CELL_COLUMNS)
             marks = ", ".join(f":{c}" for c in _CELL_COLUMNS)
             updates = ", ".join(f"{c} = excluded.{c}" for c in _CELL_COLUMNS if c not in KEY_FIELDS)
@@ -507,7 +630,12 @@ class ResultsStore:
         rows = self._conn.execute(
             f"SELECT {cell_cols}, {run_cols} FROM cells c JOIN runs r ON r.run_id = c.run_id ORDER BY {order}"
         ).fetchall()
-        return [dict(r) for r in rows]
+        out = [dict(r) for r in rows]
+        for row in out:  # JSON arrays, not JSON text inside JSON
+            for name in LIST_FIELDS:
+                if row[name] is not None:
+                    row[name] = json.loads(row[name])
+        return out
 
     def export_json(self, path: str | PathLike[str]) -> Path:
         """Write ``{"schema_version", "runs": [...], "cells": [export rows]}`` as JSON; returns the path."""
@@ -527,5 +655,6 @@ class ResultsStore:
         with out.open("w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=header)
             writer.writeheader()
-            writer.writerows(self.export_rows())
+            for row in self.export_rows():
+                writer.writerow({k: json.dumps(v) if k in LIST_FIELDS and v is not None else v for k, v in row.items()})
         return out

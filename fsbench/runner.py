@@ -5,7 +5,8 @@ both run by the same backends as the dataset builder (:mod:`fsbench.backends`):
 
 1. **pretrain** once per (method, env, seed), and per fold for methods with ``uses_folds``: the method
    gets a :class:`~fsbench.method.PretrainContext` and the pretrained object is cached on disk
-   (keyed by method, config hash, dataset hash, env, fold, seed, device), so reruns skip it.
+   (keyed by method, config hash, dataset hash, env, fold, seed, device; checksummed safetensors or
+   pickle, see :mod:`fsbench.pretrain_cache`), so reruns skip it.
 2. **evaluate** one variant for one pretrained method: for each K, a deep copy of the pretrained
    method is adapted on the K-shot support and predicts the query actions. The harness computes the
    query loss (MSE over all query steps and action dims), the adapt wall time and, when
@@ -20,17 +21,22 @@ batch 1024 on mini Hopper data: 97k samples/s over the first 1000 Adam steps, 14
 ~10k denormal weights; 97-106k throughout with flushing, same losses). Flushing changes values below
 ~1.2e-38 to 0, which no loss here can see.
 
-A cell whose method raises, or returns wrong shapes or non-finite actions, is recorded as an error
-and the run goes on. Every finished cell is written to the results store in its own transaction;
+A cell whose method raises, or returns wrong shapes, non-finite actions or actions outside the env's
+action space (``[-1, 1]``), is recorded as an error and the run goes on. Tasks run in worker processes, never in the driver (also with one worker; see
+:mod:`fsbench.backends`): a worker that dies (``os._exit``, a segfault) or runs past
+:attr:`RunConfig.timeout` fails only its task's cells, with the cause, and is replaced. While a
+method's code runs, :mod:`fsbench.sandbox` refuses its opens of the data it must not see
+(:func:`integrity_policy`); the cell records an integrity error. A stopped run
+(:class:`RunInterrupted`) keeps every finished cell. Every finished cell is written to the results store in its own transaction;
 rerunning the same command skips finished cells (``force`` redoes them).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
-import pickle
 import platform
 import subprocess
 import sys
@@ -43,12 +49,20 @@ from typing import Any
 
 import numpy as np
 
-from fsbench import __version__
+from fsbench import __version__, pretrain_cache
+from fsbench.backends import Interrupted
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
 from fsbench.paths import data_home
-from fsbench.store import POLICY, TRAJECTORIES, Store, atomic_write
+from fsbench.sandbox import Policy, enforcing, harness_code, plugin_code, policy_for
+from fsbench.store import POLICY, TRAJECTORIES, Store
 from fsbench.suite import Suite, Unit, get_suite
 from fsbench.tasks import DEFAULT_SHOTS, TaskKey, folds, query_indices, support_indices, task_seed
+
+DEFAULT_TASK_TIMEOUT_S = 3600.0
+"""``fsbench run``'s per-task time limit. The reference methods' slowest task on ``mini`` (Multi-Task's
+pretraining, ~15M samples at ~100k samples/s on one core) takes minutes, so an hour is generous on a
+loaded machine while a hung method still costs at most an hour per task; pass ``--timeout 0`` for
+suites as large as ``imujoco``, whose pretraining on ~100 variants can take hours."""
 
 PREDICT_CHUNK = 16384
 """Query observations per ``predict`` call (bounded memory for 50-shot queries of 50k steps)."""
@@ -68,6 +82,10 @@ class RunConfig:
     workers: int = 1
     backend: str = "local"
     address: str | None = None
+    timeout: float | None = None
+    """Seconds one task may run (a pretraining, or one variant's evaluation over all its shots) before its
+    worker is killed and its cells are recorded as errors; None or 0: no limit. ``fsbench run --timeout``
+    defaults to :data:`DEFAULT_TASK_TIMEOUT_S`."""
     device: str = "cpu"
     results: Path = Path("results/mini.sqlite")
     force: bool = False
@@ -158,7 +176,12 @@ def _pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Pa
     train_units = [suite.unit(k) for k in job.train_variants]
 
     def training_tasks() -> list[TrainingTask]:
-        return [TrainingTask(u.key, u.variant.category, store.load_trajectories(u)) for u in train_units]  # type: ignore[union-attr]
+        with harness_code():  # the harness reads what the method is given, past the integrity policy
+            return [TrainingTask(u.key, u.variant.category, store.load_trajectories(u)) for u in train_units]  # type: ignore[union-attr]
+
+    def base_policy() -> Any:
+        with harness_code():
+            return store.load_policy(base)
 
     env = gym.make(base_gym_id(job.env))
     try:
@@ -168,7 +191,7 @@ def _pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Pa
     return PretrainContext(
         suite=suite.name, env=job.env, base_env_id=base_gym_id(job.env), fold=job.fold, seed=job.seed,
         device=device, cache_dir=cache_dir, observation_space=obs_space, action_space=act_space,  # type: ignore[arg-type]
-        _base_policy=lambda: store.load_policy(base), _training_tasks=training_tasks,
+        _base_policy=base_policy, _training_tasks=training_tasks,
     )
 
 
@@ -184,16 +207,19 @@ def worker_torch_settings() -> None:
 
 def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, overrides: dict[str, str],
                   device: str, cache_path: str) -> str:
-    """Pretrain ``job``'s method and pickle it to ``cache_path`` (a worker task). Returns the path."""
+    """Pretrain ``job``'s method and cache it as the entry ``cache_path`` (a worker task; see
+    :mod:`fsbench.pretrain_cache`). Returns the path."""
     from fsbench.registry import instantiate
 
     worker_torch_settings()
     store = Store(get_suite(suite_name), store_root)
-    method, _, _ = instantiate(job.method, overrides)
+    with plugin_code():  # importing the plugin's module and constructing the method run its code
+        method, _, _ = instantiate(job.method, overrides)
     cache_dir = Path(cache_path).with_suffix(".d")
     cache_dir.mkdir(parents=True, exist_ok=True)
     pretrain_method(method, job, store, device, cache_dir)
-    atomic_write(Path(cache_path), pickle.dumps(method))
+    pretrain_cache.save(Path(cache_path), method, name=job.method, config_hash=job.config_hash, device=device,
+                        overrides=overrides)
     return cache_path
 
 
@@ -201,31 +227,75 @@ def pretrain_method(method: Any, job: PretrainJob, store: Store, device: str, ca
     """Pretrain a method *instance* for ``job`` exactly as the runner does (the context it gets, the
     data it may see); returns ``method``. :func:`pretrain_task` is this for a registered method name;
     the pytest plugin calls it for method classes that are not registered."""
-    method.pretrain(_pretrain_context(store, job, device, cache_dir))
+    ctx = _pretrain_context(store, job, device, cache_dir)
+    with plugin_code():
+        method.pretrain(ctx)
     return method
 
 
-def _check_actions(a: Any, n: int, act_dim: int) -> np.ndarray:
+def _check_actions(a: Any, n: int, act_space: Any) -> np.ndarray:
+    """``a`` as float32 if it is ``n`` finite actions inside ``act_space`` (the env's Box; every env here
+    has [-1, 1]); raises otherwise, failing the cell: an out-of-range action would be clipped by the
+    env, so its query loss would describe a policy that does not exist."""
+    from fsbench.method import action_range_problem
+
+    act_dim = int(act_space.shape[0])
     if not isinstance(a, np.ndarray):
         raise TypeError(f"predict returned {type(a).__name__}, expected a numpy array")
     if a.shape != (n, act_dim):
         raise ValueError(f"predict returned shape {a.shape}, expected {(n, act_dim)}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"predict returned {int(np.sum(~np.isfinite(a)))} non-finite values")
+    problem = action_range_problem(a, act_space)
+    if problem is not None:
+        raise ValueError(problem)
     return a.astype(np.float32, copy=False)
 
 
-def _predict_all(method: Any, obs: np.ndarray, act_dim: int) -> np.ndarray:
+def _predict_all(method: Any, obs: np.ndarray, act_space: Any) -> np.ndarray:
     out = []
     for start in range(0, len(obs), PREDICT_CHUNK):
         chunk = obs[start:start + PREDICT_CHUNK].copy()
-        out.append(_check_actions(method.predict(chunk), len(chunk), act_dim))
-    return np.concatenate(out) if out else np.zeros((0, act_dim), np.float32)
+        with plugin_code():
+            actions = method.predict(chunk)
+        out.append(_check_actions(actions, len(chunk), act_space))
+    return np.concatenate(out) if out else np.zeros((0, int(act_space.shape[0])), np.float32)
 
 
 def reward_seed(suite: str, variant: str, seed: int) -> str:
     """The name the reward episodes' reset seeds derive from (identical for target and adapted policy)."""
     return f"{suite}/{variant}/reward/{seed}"
+
+
+def trajectory_scores(sq_err: np.ndarray, q_act: np.ndarray, n_trajectories: int) -> dict[str, Any]:
+    """Per-trajectory query losses and the zero-action predictor's losses of one cell's query.
+
+    ``sq_err`` and ``q_act`` are the flat ``(N * T, act_dim)`` squared errors and target actions of
+    ``N`` equal-length trajectories; each trajectory's loss is the MSE over its steps and action dims,
+    so their mean is the cell's ``query_loss`` (up to rounding). The zero-action loss (the mean squared
+    target action) is the floor the normalised query loss divides by (:mod:`fsbench.stats`).
+    """
+    zero = q_act.astype(np.float64) ** 2
+    return {"trajectory_losses": sq_err.reshape(n_trajectories, -1).mean(axis=1).tolist(),
+            "trajectory_zero_losses": zero.reshape(n_trajectories, -1).mean(axis=1).tolist(),
+            "zero_action_loss": float(np.mean(zero))}
+
+
+def random_policy_return(make: Any, act_space: Any, episodes: int, steps: int, seed: str) -> float:
+    """Mean return of a uniform-random policy over the reward blocks named ``seed`` (D4RL's floor).
+
+    The same blocks and reset seeds as the target's and the adapted policy's returns; the actions come
+    from their own generator, seeded by name, so the floor is reproducible on any machine.
+    """
+    from fsbench.rollouts import rollout
+    from fsbench.seeding import rng
+
+    gen = rng(seed, "random-policy")
+    low, high = act_space.low.astype(np.float64), act_space.high.astype(np.float64)
+
+    def act(o: np.ndarray) -> np.ndarray:
+        return gen.uniform(low, high, size=(len(o), len(low))).astype(np.float32)
+
+    _, stats = rollout(make, act, episodes, steps, seed, record=False)
+    return stats.mean_return
 
 
 def evaluate_task(job: PretrainJob, variant_key: str, shots: Sequence[int], suite_name: str, store_root: str | None,
@@ -240,37 +310,45 @@ def evaluate_task(job: PretrainJob, variant_key: str, shots: Sequence[int], suit
     store = Store(suite, store_root)
     unit = suite.unit(variant_key)
     traj = store.load_trajectories(unit)
-    pretrained = pickle.loads(Path(cache_path).read_bytes())
+    pretrained = pretrain_cache.load(Path(cache_path), name=job.method, config_hash=job.config_hash)
     make = unit_env_factory(unit)
     probe = make()
     obs_space, act_space = probe.observation_space, probe.action_space
     probe.close()
-    target_reward = None
+    target_reward = random_reward = None
     if episodes > 0:
         target = store.load_policy(unit)
         _, stats = rollout(make, target.act, episodes, suite.evaluation.steps, reward_seed(suite.name, unit.key, job.seed), record=False)
         target_reward = stats.mean_return
+        random_reward = random_policy_return(make, act_space, episodes, suite.evaluation.steps,  # type: ignore[arg-type]
+                                             reward_seed(suite.name, unit.key, job.seed))
     results = []
     for k in shots:
         task = TaskKey(suite.name, unit.key, k, job.seed)
         started = time.time()
         row: dict[str, Any] = {"method": job.method, "env": job.env, "fold": unit.variant.category,  # type: ignore[union-attr]
                                "variant": unit.variant.id, "shots": k, "seed": job.seed,  # type: ignore[union-attr]
-                               "started": started, "target_reward": target_reward}
+                               "started": started, "target_reward": target_reward, "random_reward": random_reward}
         try:
-            method = copy.deepcopy(pretrained)
+            with plugin_code():  # deepcopy may run the method's __deepcopy__ / __reduce_ex__
+                method = copy.deepcopy(pretrained)
             t0 = time.perf_counter()
             if k > 0:
                 support = Support(traj[support_indices(task, len(traj))], obs_space, act_space, task_seed(task))  # type: ignore[arg-type]
-                method.adapt(support)
+                with plugin_code():
+                    method.adapt(support)
             row["adapt_time_s"] = time.perf_counter() - t0
             query = traj[query_indices(task, len(traj))]
             q_obs, q_act = query.flat()
-            pred = _predict_all(method, q_obs, traj.act_dim)
-            row["query_loss"] = float(np.mean((pred.astype(np.float64) - q_act) ** 2))
+            pred = _predict_all(method, q_obs, act_space)
+            sq_err = (pred.astype(np.float64) - q_act) ** 2
+            row["query_loss"] = float(np.mean(sq_err))
+            row.update(trajectory_scores(sq_err, q_act, len(query)))
             if episodes > 0:
                 def act(o: np.ndarray, m: Any = method) -> np.ndarray:
-                    return _check_actions(m.predict(o.copy()), len(o), traj.act_dim)
+                    with plugin_code():
+                        actions = m.predict(o.copy())
+                    return _check_actions(actions, len(o), act_space)
 
                 _, stats = rollout(make, act, episodes, suite.evaluation.steps, reward_seed(suite.name, unit.key, job.seed), record=False)
                 row["reward"] = stats.mean_return
@@ -325,9 +403,79 @@ def ensure_data(store: Store, units: list[Unit], workers: int, progress: bool) -
         store.verified_path(u, TRAJECTORIES)
 
 
+class RunInterrupted(Interrupted):
+    """A run stopped by SIGINT, SIGTERM or SIGHUP: its workers are stopped, every cell that finished
+    before is in the results store (``kept_ok`` + ``kept_error`` of this run, ``skipped`` from earlier
+    ones, out of ``cells`` left to do), and rerunning ``command`` completes the rest."""
+
+    def __init__(self, stopped: Interrupted, state: _RunState):
+        super().__init__(stopped.signal, stopped.running, stopped.queued)
+        self.kept_ok, self.kept_error = state.counts["ok"], state.counts["error"]
+        self.cells, self.skipped = state.cells, state.skipped
+        self.results, self.command = state.config.results, state.config.command
+
+
+class _RunState:
+    """What a run has done so far (for :class:`RunInterrupted`) and the workers it runs tasks on: one
+    pool (or Ray session) for pretraining and evaluation, opened on first use, closed by :func:`run`."""
+
+    def __init__(self, config: RunConfig):
+        self.config = config
+        self.counts = {"ok": 0, "error": 0}
+        self.cells = self.skipped = 0
+        self._stack = contextlib.ExitStack()
+        self._map: Any = None
+
+    def map(self, fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None) -> tuple[list[Any], dict[int, str]]:
+        if self._map is None:
+            from fsbench.backends import executor
+
+            self._map = self._stack.enter_context(executor(self.config.backend, self.config.workers, self.config.address,
+                                                           self.config.timeout))
+        return self._map(fn, tasks, poll, on_done)  # type: ignore[no-any-return]
+
+    def close(self) -> None:
+        self._stack.close()
+
+
+def in_worker(fn: Any, policy: Policy | None, *args: Any) -> Any:
+    """Run the task ``fn(*args)`` (:func:`pretrain_task` or :func:`evaluate_task`, whose first argument is
+    the job) as the runner's workers do: :func:`worker_torch_settings`, and the integrity ``policy``
+    (:mod:`fsbench.sandbox`) applied to the method's code, including its module's import."""
+    from fsbench.registry import load_method
+
+    worker_torch_settings()
+    with enforcing(policy):
+        with plugin_code():
+            load_method(args[0].method)
+        return fn(*args)
+
+
+def integrity_policy(store: Store, results: Path, cache_root: Path, cache_dir: Path) -> Policy:
+    """What a method may not open while its code runs: the data home, the suite's store roots (every
+    variant's files, its query trajectories included), the pretraining cache (other jobs' pretrained
+    states) and the results store; its own ``cache_dir`` excepted. What it is given, the harness reads."""
+    return policy_for(deny=[data_home(), *store.read_roots, cache_root], deny_files=[results], allow=[cache_dir])
+
+
 def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
-    """Run the grid of ``config``; returns a summary (cells done/skipped/failed, wall time, run id)."""
-    from fsbench.backends import run_local, run_ray
+    """Run the grid of ``config``; returns a summary (cells done/skipped/failed, wall time, run id).
+
+    Raises :class:`RunInterrupted` when stopped (Ctrl-C; SIGTERM under
+    :func:`fsbench.backends.stop_on_signals`), after stopping the workers; finished cells are kept.
+    """
+    state = _RunState(config)
+    try:
+        return _run(config, progress, state)
+    except Interrupted as exc:
+        raise RunInterrupted(exc, state) from exc
+    except KeyboardInterrupt as exc:
+        raise RunInterrupted(Interrupted("SIGINT"), state) from exc
+    finally:
+        state.close()
+
+
+def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
     from fsbench.registry import get_method, instantiate
     from fsbench.results import CellKey, CellResult, ResultsStore, RunRecord
 
@@ -338,6 +486,8 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     if bad_shots:
         raise FsbenchError(f"shots {bad_shots} impossible: suite {suite.name} has {suite.rollouts.trajectories} "
                            "trajectories per variant and at least one must remain for the query")
+    if not config.methods:
+        raise FsbenchError(no_methods_message())
     methods: dict[str, tuple[type, str]] = {}
     configs: dict[str, Any] = {}
     for name in config.methods:
@@ -387,19 +537,21 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
             if left:
                 work.append((job, vkey, left))
     total_cells = sum(len(w[2]) for w in work)
+    state.cells, state.skipped = total_cells, skipped
 
     def execute(fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None) -> tuple[list[Any], dict[int, str]]:
-        if config.backend == "ray":
-            return run_ray(fn, tasks, config.workers, config.address, poll, on_done)
-        if config.backend == "local":
-            return run_local(fn, tasks, config.workers, poll, on_done)
-        raise FsbenchError(f"unknown backend {config.backend!r}: choose local or ray")
+        # Every task runs in a worker (never here), under the integrity policy of its job (task[0]).
+        policies = {job: integrity_policy(store, config.results, cache_root, Path(cache_of[job]).with_suffix(".d"))
+                    for job in {t[0] for t in tasks}}
+        return state.map(in_worker, [(fn, policies[t[0]], *t) for t in tasks], poll, on_done)
 
     # 1. pretraining (cached)
     cache_root = Path(config.pretrain_cache) if config.pretrain_cache is not None else data_home() / "pretrained" / suite.name
     pending_jobs = sorted({w[0] for w in work}, key=lambda j: (j.method, j.env, str(j.fold), j.seed))
     cache_of = {j: str(cache_root / j.method / f"{j.cache_name(dataset_hash, config.device)}.pkl") for j in pending_jobs}
-    to_pretrain = [j for j in pending_jobs if not Path(cache_of[j]).exists()]
+    # A damaged or incomplete entry is reported, removed and pretrained again (never fails the cells).
+    to_pretrain = [j for j in pending_jobs
+                   if not pretrain_cache.usable(Path(cache_of[j]), name=j.method, config_hash=j.config_hash)]
     pretrain_errors: dict[PretrainJob, str] = {}
     if to_pretrain:
         bar = _bar(progress, len(to_pretrain), "pretraining")
@@ -411,7 +563,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
         pretrain_errors = {to_pretrain[i]: e for i, e in failed.items()}
 
     # 2. evaluation, written cell by cell as tasks finish
-    counts = {"ok": 0, "error": 0}
+    counts = state.counts
 
     def save(rows: list[dict[str, Any]]) -> None:
         for row in rows:
@@ -420,6 +572,8 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
                 key=key, status=row["status"], query_loss=row.get("query_loss"), adapt_time_s=row.get("adapt_time_s"),
                 reward=row.get("reward"), target_reward=row.get("target_reward"),
                 normalized_reward=row.get("normalized_reward"), error=row.get("error"), run_id=run_ids[row["method"]],
+                zero_action_loss=row.get("zero_action_loss"), random_reward=row.get("random_reward"),
+                trajectory_losses=row.get("trajectory_losses"), trajectory_zero_losses=row.get("trajectory_zero_losses"),
                 config_hash=methods[row["method"]][1], started_at=_iso(row.get("started")), finished_at=_iso(row.get("finished"))))
             counts[row["status"]] += 1
 
@@ -438,7 +592,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     def on_done(i: int, rows: list[dict[str, Any]] | None, error: str | None) -> None:
         job, vkey, left = tasks[i][:3]
         if rows is None:  # the task itself died (e.g. an unpicklable pretrained state)
-            rows = _task_error_rows(suite, job, vkey, left, RuntimeError(error))
+            rows = _task_error_rows(suite, job, vkey, left, _task_failure(error))
         save(rows)  # each task's cells reach the store as soon as it ends
         if bar is not None:
             _update(bar, bar.n + len(rows))
@@ -455,15 +609,32 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     return summary
 
 
+def no_methods_message(given: str | None = None) -> str:
+    """The error for an empty method list (``--method ""``): a run of nothing would store nothing."""
+    from fsbench.registry import LIST_COMMAND, available_methods
+
+    names = ", ".join(available_methods()) or "none installed"
+    got = f" (got {given!r})" if given is not None else ""
+    return f"no method to run{got}: give --method NAME[,NAME...]; available methods: {names} (`{LIST_COMMAND}`)"
+
+
 def _iso(t: float | None) -> str | None:
     import datetime as dt
 
     return None if t is None else dt.datetime.fromtimestamp(t, dt.UTC).isoformat(timespec="seconds")
 
 
-def _task_error_rows(suite: Suite, job: PretrainJob, vkey: str, left: list[int], exc: BaseException) -> list[dict[str, Any]]:
+def _task_failure(error: str | None) -> str:
+    """The cell error of a task that ended without rows (its worker died, timed out, or it raised)."""
+    error = error or "the task ended without a result"
+    if error.startswith("timed out"):
+        error += "; `fsbench run --timeout SECONDS` gives tasks longer (0: no limit)"
+    return error
+
+
+def _task_error_rows(suite: Suite, job: PretrainJob, vkey: str, left: list[int], exc: BaseException | str) -> list[dict[str, Any]]:
     now = time.time()
-    msg = "".join(traceback.format_exception_only(type(exc), exc)).strip()
+    msg = exc if isinstance(exc, str) else "".join(traceback.format_exception_only(type(exc), exc)).strip()
     return [{"method": job.method, "env": job.env, "fold": fold_of(suite, vkey), "variant": vkey.split("/", 1)[1],
              "shots": k, "seed": job.seed, "status": "error", "error": msg, "started": now, "finished": now} for k in left]
 
@@ -483,11 +654,15 @@ def _update(bar: Any, n: int) -> None:
 
 
 __all__ = [
+    "DEFAULT_TASK_TIMEOUT_S",
     "PretrainJob",
     "RunConfig",
+    "RunInterrupted",
     "ensure_data",
     "evaluate_task",
     "git_commit",
+    "in_worker",
+    "integrity_policy",
     "plan",
     "pretrain_method",
     "pretrain_task",

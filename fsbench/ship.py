@@ -5,7 +5,10 @@ variant XML and a *slim* SB3 zip: the same policy and critics, with the Adam mom
 file compresses (``SAC.load`` works and predicts the same actions; continuing training restarts the
 optimizer moments). Trajectories are not shipped (about 6-9 MB per variant); the manifest keeps their
 sha256 and the runner regenerates them deterministically from the shipped policy on first use,
-caching them in the data home and checking them against that sha256.
+caching them in the data home and checking them against that sha256. Shipped manifests are sealed
+with their own checksum like every other (:func:`fsbench.store.write_manifest_file`); the committed
+``fsbench/shipped/mini`` manifests were resealed in place by :func:`reseal_shipped` when sealing was
+introduced, which changes no file they record.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from typing import Any
 
 from fsbench.errors import FsbenchError
 from fsbench.paths import shipped_dir
-from fsbench.store import MANIFEST, POLICY, POLICY_SB3, VARIANT_XML, Store, atomic_write, atomic_write_json
+from fsbench.store import MANIFEST, POLICY, POLICY_SB3, VARIANT_XML, Store, atomic_write, write_manifest_file
 from fsbench.suite import Suite
 
 SHIPPED_FILES = (POLICY, POLICY_SB3, VARIANT_XML)
@@ -82,6 +85,23 @@ def ship(suite: Suite, store: Store | None = None, dest: Path | None = None) -> 
         manifest.setdefault("shipped", {})["note"] = (
             "trajectories.npz is not shipped: it is regenerated from policy.safetensors on first use and "
             "checked against files['trajectories.npz']; policy_sb3.zip has its Adam moments zeroed")
-        atomic_write_json(out / MANIFEST, manifest)
+        write_manifest_file(out / MANIFEST, manifest)  # sealed: an edit of the shipped copy is caught too
         shipped[unit.key] = total
     return shipped
+
+
+def reseal_shipped(dest: Path) -> list[Path]:
+    """Add the manifest checksum to every manifest under ``dest`` that lacks one (content otherwise kept).
+
+    For shipped copies written before manifests were sealed; deterministic (the same JSON formatting
+    as every manifest), so running it twice changes nothing. Returns the manifests rewritten.
+    """
+    from fsbench.store import MANIFEST_CHECKSUM
+
+    done = []
+    for path in sorted(dest.rglob(MANIFEST)):
+        manifest = json.loads(path.read_text())
+        if MANIFEST_CHECKSUM not in manifest:
+            write_manifest_file(path, manifest)
+            done.append(path)
+    return done

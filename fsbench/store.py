@@ -11,8 +11,27 @@ Layout, per suite root (``<data home>/suites/<suite>``, and for shipped suites a
     <Env>/<unit>/_work/               checkpoints and progress of a build in progress
 
 ``<unit>`` is ``base`` or the variant id. Every file is written to a temp file and renamed, so a killed
-build leaves either the old file or the new one. Reads verify the manifest's sha256 and fail with a
-:class:`~fsbench.errors.DataError` naming the file and the command that rebuilds it.
+build leaves either the old file or the new one; the final file gets the mode a plain ``open()`` would
+give it (``0o666`` less the umask), so a group-readable data home stays group-readable. Reads verify
+the manifest's sha256 and fail with a :class:`~fsbench.errors.DataError` naming the file and the
+command that rebuilds it.
+
+**Data that is what it claims.** A store may be copied from elsewhere, so reads trust nothing on disk:
+
+- A manifest names its ``suite``, ``unit`` and ``unit_config_hash``; it is refused when read for any
+  other unit (a unit directory holding another unit's files, or a symlink to another unit's directory),
+  and verified reads refuse one built for another configuration of the suite.
+- A manifest carries ``manifest_sha256``, the sha256 of its own content without that field
+  (``json.dumps(sort_keys=True, separators=(",", ":"))``): editing a recorded return, seed or file hash
+  by hand is caught. Manifests written before fsbench sealed them have no such field: they are read as
+  before (the shipped ones were resealed) and sealed the next time fsbench rewrites them; ``fsbench
+  data verify`` counts them.
+- Only regular files inside the store root are read: a symlink leading out of the store, a FIFO or a
+  device in place of a data file is refused at once (opened non-blocking, checked with ``fstat``),
+  and a file's size is compared with the manifest's before it is hashed.
+- ``policy_sb3.zip`` is read by SB3's loader, which unpickles its ``data`` entries: verified reads scan
+  those pickles without running them (:func:`fsbench.sb3_zip.pickle_problems`) and refuse any that
+  reaches beyond the SB3, Gymnasium and NumPy objects SB3 itself writes.
 """
 
 from __future__ import annotations
@@ -20,14 +39,15 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
+import secrets
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from fsbench.errors import DataError
 from fsbench.paths import data_home, shipped_dir
-from fsbench.suite import Suite, Unit
+from fsbench.suite import Suite, Unit, check_suite_name
 
 MANIFEST = "manifest.json"
 POLICY = "policy.safetensors"
@@ -36,18 +56,79 @@ TRAJECTORIES = "trajectories.npz"
 VARIANT_XML = "variant.xml"
 
 
-def sha256_file(path: Path) -> str:
+MANIFEST_CHECKSUM = "manifest_sha256"
+"""The manifest field holding the sha256 of the rest of the manifest (see the module docstring)."""
+
+MAX_MANIFEST_BYTES = 16 << 20
+"""Larger "manifests" are refused unread (a real one is a few KB)."""
+
+
+def _kind(mode: int) -> str:
+    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory")):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _open_regular(path: Path, rebuild: str | None = None) -> tuple[int, os.stat_result]:
+    """An fd of ``path`` after checking (``fstat``) it is a regular file; DataError otherwise.
+
+    ``O_NONBLOCK`` makes opening a FIFO return at once instead of waiting for a writer.
+    """
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOCTTY", 0))
+    except OSError as exc:
+        raise DataError(f"cannot read {path.name} ({exc.strerror})", path, rebuild) from exc
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise DataError(f"{path.name} is {_kind(st.st_mode)}, not a regular file; fsbench reads only regular files",
+                        path, rebuild)
+    return fd, st
+
+
+def read_regular(path: Path, limit: int, rebuild: str | None = None) -> bytes:
+    """The bytes of the regular file ``path``, refusing FIFOs, devices and files over ``limit`` bytes."""
+    fd, st = _open_regular(path, rebuild)
+    with os.fdopen(fd, "rb") as fh:
+        if st.st_size > limit:
+            raise DataError(f"{path.name} is {st.st_size} bytes, more than the {limit} fsbench reads for it", path, rebuild)
+        return fh.read(limit + 1)[:limit]
+
+
+def sha256_file(path: Path, rebuild: str | None = None) -> str:
+    """The sha256 of the regular file ``path`` (FIFOs and devices are refused, never read)."""
+    fd, _ = _open_regular(path, rebuild)
     h = hashlib.sha256()
-    with open(path, "rb") as fh:
+    with os.fdopen(fd, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
 
 
+def _umask() -> int:
+    """The process umask, read without changing it where Linux tells it (``/proc/self/status``)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    old = os.umask(0o022)  # elsewhere: the classic set-and-restore (not thread-safe, hence the fallback only)
+    os.umask(old)
+    return old
+
+
 def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``."""
+    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``.
+
+    The temp file is created with ``os.open(..., 0o666)``, so the umask sets its mode exactly as for
+    ``open(path, "wb")`` (``tempfile.mkstemp`` would force 0600 on every stored file).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
@@ -55,12 +136,23 @@ def atomic_write(path: Path, data: bytes) -> None:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def manifest_checksum(manifest: dict[str, Any]) -> str:
+    """The sha256 a manifest records of itself: its content without :data:`MANIFEST_CHECKSUM`."""
+    body = {k: v for k, v in manifest.items() if k != MANIFEST_CHECKSUM}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def write_manifest_file(path: Path, manifest: dict[str, Any]) -> None:
+    """Write ``manifest`` to ``path`` atomically, sealed with its own checksum (``manifest`` is not changed)."""
+    atomic_write_json(path, {**manifest, MANIFEST_CHECKSUM: manifest_checksum(manifest)})
 
 
 @dataclass(frozen=True)
@@ -85,7 +177,7 @@ class Store:
 
     def __init__(self, suite: Suite, root: str | Path | None = None, shipped_root: str | Path | None = None):
         self.suite = suite
-        self.root = Path(root) if root is not None else data_home() / "suites" / suite.name
+        self.root = Path(root) if root is not None else data_home() / "suites" / check_suite_name(suite.name)
         self.read_roots = [self.root]
         shipped = Path(shipped_root) if shipped_root is not None else shipped_dir() / suite.name
         if shipped.is_dir() and shipped.resolve() != self.root.resolve():
@@ -102,33 +194,83 @@ class Store:
     def work_dir(self, unit: Unit) -> Path:
         return self.unit_dir(unit) / "_work"
 
-    def _manifest_path(self, unit: Unit) -> Path | None:
-        for r in self.read_roots:
-            p = r / unit.key / MANIFEST
-            if p.exists():
-                return p
-        return None
-
-    def manifest(self, unit: Unit) -> dict[str, Any] | None:
-        """The unit's manifest (writable root first, then shipped), or None if never built."""
-        p = self._manifest_path(unit)
-        if p is None:
-            return None
-        try:
-            return json.loads(p.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"manifest of {unit.key} is not valid JSON ({exc})", p, self.rebuild_command(unit)) from exc
-
-    def write_manifest(self, unit: Unit, manifest: dict[str, Any]) -> None:
-        atomic_write_json(self.unit_dir(unit) / MANIFEST, manifest)
-
-    def file_path(self, unit: Unit, name: str) -> Path | None:
-        """Where ``name`` of ``unit`` is readable, or None."""
+    def _locate(self, unit: Unit, name: str) -> tuple[Path, Path] | None:
+        """(read root, path) of the first read root holding ``name`` of ``unit`` (a dangling link is absent)."""
         for r in self.read_roots:
             p = r / unit.key / name
             if p.exists():
-                return p
+                return r, p
         return None
+
+    def _inside(self, root: Path, path: Path, unit: Unit) -> None:
+        """Refuse ``path`` when it (or a directory on the way) is a symlink leading out of ``root``."""
+        real, base = path.resolve(), root.resolve()
+        if not real.is_relative_to(base):
+            raise DataError(f"{path.name} of {unit.key} is a symlink to {real}, outside the store {base}; fsbench "
+                            "reads only files inside the store", path, self.rebuild_command(unit))
+
+    def _manifest_path(self, unit: Unit) -> Path | None:
+        found = self._locate(unit, MANIFEST)
+        return None if found is None else found[1]
+
+    def manifest(self, unit: Unit) -> dict[str, Any] | None:
+        """The unit's manifest (writable root first, then shipped), or None if never built.
+
+        Raises :class:`DataError` when it is not a regular JSON file inside the store, when it belongs to
+        another suite or unit, or when its own checksum does not match (see the module docstring). The
+        returned dict has no :data:`MANIFEST_CHECKSUM` field: it is what :meth:`write_manifest` was given.
+        """
+        found = self._locate(unit, MANIFEST)
+        if found is None:
+            return None
+        root, p = found
+        cmd = self.rebuild_command(unit)
+        self._inside(root, p, unit)
+        try:
+            m = json.loads(read_regular(p, MAX_MANIFEST_BYTES, cmd))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(f"manifest of {unit.key} is not valid JSON ({exc})", p, cmd) from exc
+        if not isinstance(m, dict):
+            raise DataError(f"manifest of {unit.key} is not valid JSON (not an object)", p, cmd)
+        owner = (m.get("suite"), m.get("unit"))
+        linked = p.parent.resolve() != root.resolve() / unit.key
+        if owner != (self.suite.name, unit.key) and linked:  # a rebuild would write into the other unit's directory
+            raise DataError(f"the directory of {unit.key} (suite {self.suite.name}) is a link to {p.parent.resolve()}, "
+                            f"which holds {owner[1]!r} of suite {owner[0]!r}: remove the link (not its target), then "
+                            f"rebuild with `{cmd}`", p)
+        if owner != (self.suite.name, unit.key):
+            raise DataError(f"the manifest in the directory of {unit.key} (suite {self.suite.name}) belongs to "
+                            f"{owner[1]!r} of suite {owner[0]!r}: the unit's files were swapped or its directory links "
+                            "to another unit's", p, cmd)
+        recorded = m.pop(MANIFEST_CHECKSUM, None)
+        if recorded is not None and recorded != manifest_checksum(m):
+            raise DataError(f"manifest of {unit.key} was modified after fsbench wrote it (its {MANIFEST_CHECKSUM} "
+                            f"{str(recorded)[:12]}... does not match its content)", p, cmd)
+        return m
+
+    def check_config(self, unit: Unit, manifest: dict[str, Any]) -> None:
+        """Refuse a manifest of ``unit`` recorded for another configuration of the suite (DataError)."""
+        expected = self.suite.unit_config_hash(unit)
+        if manifest.get("unit_config_hash") != expected:
+            raise DataError(f"{unit.key} was built for another configuration of suite {self.suite.name} (unit_config_hash "
+                            f"{str(manifest.get('unit_config_hash'))[:12]}..., this suite's is {expected[:12]}...)",
+                            self._manifest_path(unit), self.rebuild_command(unit))
+
+    def manifest_sealed(self, unit: Unit) -> bool:
+        """Whether the unit's manifest carries its own checksum (False for manifests of older fsbench)."""
+        p = self._manifest_path(unit)
+        try:
+            return p is not None and MANIFEST_CHECKSUM in json.loads(read_regular(p, MAX_MANIFEST_BYTES))
+        except (DataError, ValueError):
+            return False
+
+    def write_manifest(self, unit: Unit, manifest: dict[str, Any]) -> None:
+        write_manifest_file(self.unit_dir(unit) / MANIFEST, manifest)
+
+    def file_path(self, unit: Unit, name: str) -> Path | None:
+        """Where ``name`` of ``unit`` is readable, or None."""
+        found = self._locate(unit, name)
+        return None if found is None else found[1]
 
     def put_file(self, unit: Unit, name: str, data: bytes, manifest: dict[str, Any]) -> None:
         """Atomically write ``name`` and record its checksum in ``manifest`` (caller writes it)."""
@@ -142,21 +284,43 @@ class Store:
 
     # ---------------------------------------------------------------- verified reads
     def verified_path(self, unit: Unit, name: str) -> Path:
-        """The path of ``name`` after checking its sha256 against the manifest."""
+        """The path of ``name`` after checking the manifest is this unit's and the file matches it.
+
+        In order, each failure a :class:`DataError` naming the file and the rebuild command: a manifest
+        of this suite, unit and configuration; a regular file inside the store; the recorded size (before
+        any hashing, so a huge or endless file is never read); the recorded sha256; and for
+        ``policy_sb3.zip`` no pickled code beyond what SB3 itself writes.
+        """
         m = self.manifest(unit)
         cmd = self.rebuild_command(unit)
         if m is None:
             raise DataError(f"{unit.key} of suite {self.suite.name} is not built (no {MANIFEST})",
                             self.root / unit.key / MANIFEST, cmd)
+        self.check_config(unit, m)
         entry = m.get("files", {}).get(name)
-        path = self.file_path(unit, name)
-        if entry is None or path is None:
+        found = self._locate(unit, name)
+        if entry is None or found is None:
             raise DataError(f"{name} of {unit.key} (suite {self.suite.name}) is missing",
-                            path or self.unit_dir(unit) / name, cmd)
-        actual = sha256_file(path)
+                            found[1] if found else self.unit_dir(unit) / name, cmd)
+        root, path = found
+        self._inside(root, path, unit)
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode):
+            raise DataError(f"{name} of {unit.key} is {_kind(st.st_mode)}, not a regular file", path, cmd)
+        if st.st_size != entry.get("bytes"):
+            raise DataError(f"{name} of {unit.key} is corrupt: {st.st_size} bytes, the manifest records "
+                            f"{entry.get('bytes')}", path, cmd)
+        actual = sha256_file(path, cmd)
         if actual != entry["sha256"]:
             raise DataError(f"{name} of {unit.key} is corrupt: sha256 {actual[:12]}... does not match the manifest's "
                             f"{entry['sha256'][:12]}...", path, cmd)
+        if name == POLICY_SB3:
+            from fsbench.sb3_zip import pickle_problems
+
+            problems = pickle_problems(read_regular(path, st.st_size, cmd))
+            if problems:
+                raise DataError(f"{name} of {unit.key} holds pickled code fsbench does not trust ({problems[0]}); "
+                                "SB3's loader would run it", path, cmd)
         return path
 
     def load_policy(self, unit: Unit, device: str = "cpu") -> Any:
@@ -209,6 +373,11 @@ class Store:
                 continue
             if m is None:
                 problems.append(Problem(unit.key, MANIFEST, "not built"))
+                continue
+            try:
+                self.check_config(unit, m)
+            except DataError as exc:
+                problems.append(Problem(unit.key, MANIFEST, str(exc)))
                 continue
             expected = [POLICY, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML])
             pending = {TRAJECTORIES} if self.rollouts_pending(unit) else set()

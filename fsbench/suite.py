@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import re
 import tomllib
 from dataclasses import asdict, dataclass, field
 from importlib import resources
@@ -18,6 +19,9 @@ from typing import Any
 
 from fsbench.errors import FsbenchError, UnknownNameError
 from fsbench.variants import ENVS, VariantSpec, all_variants, parse_variant
+
+SAC_TRAINERS = ("sb3", "batched")
+"""The values of ``[sac] trainer``."""
 
 
 @dataclass(frozen=True)
@@ -30,6 +34,15 @@ class SACConfig:
     """Steps between resumable checkpoints (model + replay buffer)."""
     kwargs: dict[str, Any] = field(default_factory=dict)
     """SB3 ``SAC(...)`` keyword arguments that differ from SB3's defaults."""
+    trainer: str = "sb3"
+    """``"sb3"``: one SB3 ``SAC.learn`` per unit. ``"batched"``: :mod:`fsbench.sac`, the same algorithm with
+    the units of one env trained together as the agents of one process (see README, "Batched SAC").
+    The default stays SB3 itself: the batched trainer is faster only when several units share a task."""
+
+    def __post_init__(self) -> None:
+        if self.trainer not in SAC_TRAINERS:
+            raise FsbenchError(f"[sac] trainer = {self.trainer!r} is not a SAC trainer: choose one of "
+                               f"{', '.join(repr(t) for t in SAC_TRAINERS)}")
 
     def steps_for(self, env: str) -> int:
         """The training budget of a policy of ``env``."""
@@ -137,7 +150,9 @@ class Suite:
         description, leaves the units already built valid."""
         return {"suite": self.name, "seed": self.seed, "unit": unit.key,
                 "sac": {"total_timesteps": self.sac.steps_for(unit.env), "checkpoint_every": self.sac.checkpoint_every,
-                        "kwargs": self.sac.kwargs},
+                        "kwargs": self.sac.kwargs,
+                        # only a non-default trainer is recorded, so units built before the field existed stay valid
+                        **({} if self.sac.trainer == "sb3" else {"trainer": self.sac.trainer})},
                 "rollouts": asdict(self.rollouts), "evaluation": asdict(self.evaluation)}
 
     def unit_config_hash(self, unit: Unit) -> str:
@@ -161,6 +176,23 @@ def _from_toml(data: dict[str, Any]) -> Suite:
         seed=int(data.get("seed", 0)), sac=SACConfig(**data["sac"]), rollouts=RolloutConfig(**data["rollouts"]),
         evaluation=EvalConfig(**data["evaluation"]), ship=bool(data.get("ship", False)),
     )
+
+
+SUITE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+"""What a suite name may be: it names a directory under ``<data home>/suites``, so no path separators,
+no leading dot (``.``, ``..``) and nothing a shell or file system treats specially."""
+
+
+def check_suite_name(name: str) -> str:
+    """``name`` if it is a valid suite name (:data:`SUITE_NAME_RE`); :class:`FsbenchError` otherwise.
+
+    Checked before a store path is built from the name, so ``--suite ../../x`` can never read or write
+    outside the data home.
+    """
+    if not isinstance(name, str) or not SUITE_NAME_RE.match(name):
+        raise FsbenchError(f"invalid suite name {name!r}: use 1-64 letters, digits, '-', '_' or '.', starting with a "
+                           "letter or digit (e.g. imujoco-official)")
+    return name
 
 
 def suite_names() -> list[str]:

@@ -9,9 +9,9 @@ before a run, on real env data generated on the fly (no built dataset needed)::
     check_method(MyMethod)                      # or a zero-arg factory, or a registered name
 
 Each check is also a public function a plugin author can call alone in their own tests
-(:func:`check_protocol`, :func:`check_deepcopy`, :func:`check_pickle`, :func:`check_predict_shapes`,
-:func:`check_finite`, :func:`check_action_range`, :func:`check_input_unmodified`,
-:func:`check_zero_shot`, :func:`check_no_carry_over`, :func:`check_determinism`,
+(:func:`check_protocol`, :func:`check_config_ranges`, :func:`check_deepcopy`, :func:`check_pickle`,
+:func:`check_predict_shapes`, :func:`check_finite`, :func:`check_action_range`, :func:`check_input_unmodified`,
+:func:`check_state_dict`, :func:`check_zero_shot`, :func:`check_no_carry_over`, :func:`check_determinism`,
 :func:`check_batch_independence`...). A
 failure raises :class:`MethodCheckError` (an ``AssertionError``, so pytest shows it as a test failure)
 naming the check.
@@ -45,7 +45,17 @@ from typing import Any, TypeVar
 import gymnasium as gym
 import numpy as np
 
-from fsbench.method import PretrainContext, Support, TrainingTask, method_config
+from fsbench.method import (
+    ACTION_ATOL,
+    RANGE,
+    ConfigRangeError,
+    PretrainContext,
+    Support,
+    TrainingTask,
+    action_range_problem,
+    has_state_dict,
+    method_config,
+)
 from fsbench.trajectories import Trajectories
 
 ATOL = 1e-6
@@ -298,6 +308,63 @@ def check_protocol(cls: type) -> None:
                                            + "; ".join(problems))
 
 
+def check_config_ranges(cls: type) -> None:
+    """The Config's defaults lie in their declared ranges (:func:`fsbench.method.ranged`), and building
+    the Config with an out-of-range value (NaN, or a non-choice) raises, i.e. its ``__post_init__``
+    calls :func:`fsbench.method.check_config`. A Config that declares no ranges passes."""
+    config_cls = cls.Config  # type: ignore[attr-defined]
+    try:
+        default = config_cls()
+    except ConfigRangeError as exc:
+        raise MethodCheckError("config_ranges", f"a default is outside its declared range: {exc}") from exc
+    for f in dataclasses.fields(default):
+        bounds = f.metadata.get(RANGE)
+        if bounds is None:
+            continue
+        bad: Any = "<not one of the choices>" if bounds.choices is not None else float("nan")
+        if isinstance(getattr(default, f.name), tuple):
+            bad = (bad,)
+        try:
+            dataclasses.replace(default, **{f.name: bad})
+        except ConfigRangeError:
+            continue
+        raise MethodCheckError("config_ranges", f"{config_cls.__qualname__}.{f.name} declares a range but "
+                                                f"{f.name}={bad!r} was accepted: add `def __post_init__(self): "
+                                                "fsbench.method.check_config(self)` to the Config")
+
+
+def check_state_dict(factory: Callable[[], Any], pretrained: Any, support: Support, obs: np.ndarray,
+                     device: str = "cpu", zero_shot: bool = True) -> None:
+    """For a method with ``state_dict``/``load_state_dict`` (cached as safetensors, see
+    :mod:`fsbench.pretrain_cache`): a fresh instance restored from the pretrained state through the
+    cache's own encoding predicts *exactly* what the pretrained method does, before (with
+    ``zero_shot``) and after adapting on ``support``. Methods without them are cached as a pickle
+    (:func:`check_pickle` covers them)."""
+    from fsbench.pretrain_cache import encode_state, restore_state
+
+    name = "state_dict"
+    data = _call(name, "state_dict (encoded as safetensors)", encode_state, pretrained)
+    restored = _call(name, "constructing the method", factory)
+    _call(name, "load_state_dict", restore_state, restored, data, device)
+    pairs = [(pretrained, restored, "the restored method")] if zero_shot else []
+    with global_rng(2):
+        original_adapted = _adapted(name, pretrained, support)
+    with global_rng(2):
+        restored_adapted = _adapted(name, restored, support)
+    pairs.append((original_adapted, restored_adapted, "the restored method, once adapted,"))
+    for a, b, what in pairs:
+        with global_rng(0):
+            pa = _predict(name, a, obs)
+        with global_rng(0):
+            pb = _predict(name, b, obs)
+        if pa.shape != pb.shape or not np.array_equal(pa, pb, equal_nan=True):
+            raise MethodCheckError(name, f"{what} predicts differently from the pretrained method (max |diff| "
+                                         f"{_max_diff(pa, pb) if pa.shape == pb.shape else float('nan'):.3g}): "
+                                         "state_dict must hold every tensor adapt and predict use, and "
+                                         "load_state_dict must restore what a state dict does not carry "
+                                         "(requires_grad, eval mode, derived attributes)")
+
+
 def check_pretrain(method: Any, ctx: PretrainContext) -> None:
     """``pretrain(ctx)`` runs and leaves the context's training trajectories unchanged (they are shared)."""
     tasks = _call("pretrain", "ctx.training_tasks()", ctx.training_tasks)
@@ -336,8 +403,9 @@ def _check_clone_predicts(check: str, original: Any, clone: Any, obs: np.ndarray
 
 
 def check_pickle(pretrained: Any, obs: np.ndarray | None = None) -> None:
-    """The pretrained method survives ``pickle`` (the runner caches pretrained methods as pickles and
-    ships them to worker processes), and the unpickled copy predicts the same when ``obs`` is given."""
+    """The pretrained method survives ``pickle`` (the runner caches a method without ``state_dict`` as a
+    checksummed pickle, and the pytest plugin pickles unregistered classes), and the unpickled copy
+    predicts the same when ``obs`` is given."""
     import pickle
 
     data = _call("pickle", "pickle.dumps(pretrained method)", pickle.dumps, pretrained)
@@ -385,13 +453,9 @@ def check_finite(method: Any, obs: np.ndarray) -> None:
 def check_action_range(method: Any, obs: np.ndarray, action_space: gym.spaces.Box) -> None:
     """Every predicted action lies in the env's action range (``[-1, 1]``): the env would clip the rest,
     so out-of-range actions score a query loss the policy does not really have."""
-    out = np.asarray(_predict("action_range", method, obs), np.float64)
-    low, high = np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64)
-    tol = 1e-6
-    if (out < low - tol).any() or (out > high + tol).any():
-        raise MethodCheckError("action_range", f"predicted actions range over [{out.min():.4g}, {out.max():.4g}], "
-                                               f"outside the action space [{low.min():g}, {high.max():g}] "
-                                               "(squash with tanh or clip)")
+    problem = action_range_problem(_predict("action_range", method, obs), action_space)
+    if problem is not None:  # the very check the runner fails a cell on
+        raise MethodCheckError("action_range", problem)
 
 
 def check_input_unmodified(method: Any, obs: np.ndarray) -> None:
@@ -417,7 +481,7 @@ def check_zero_shot(pretrained: Any, obs: np.ndarray, action_space: gym.spaces.B
                                             f"expected {(len(obs), act_dim)}")
     if not np.isfinite(out).all():
         raise MethodCheckError("zero_shot", "before adapt, predict returned non-finite actions")
-    if (out < action_space.low - 1e-6).any() or (out > action_space.high + 1e-6).any():
+    if (out < action_space.low - ACTION_ATOL).any() or (out > action_space.high + ACTION_ATOL).any():
         raise MethodCheckError("zero_shot", "before adapt, predict returned actions outside the action space")
 
 
@@ -562,6 +626,7 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
 
     if cls is not None:
         step("protocol", check_protocol, cls)
+        step("config_ranges", check_config_ranges, cls)
         cfg = config if config is not None else method_config(cls, overrides)
         factory = functools.partial(cls, cfg)
     assert factory is not None
@@ -569,6 +634,7 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
         first = step("construct", lambda: _call("construct", "constructing the method", factory))
         if cls is None:
             step("protocol", check_protocol, type(first))
+            step("config_ranges", check_config_ranges, type(first))
         uses_folds = bool(type(first).uses_folds)
         if ctx is None or supports is None:
             start = time.perf_counter()
@@ -602,6 +668,10 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
         for m in adapted:
             step("action_range", check_action_range, m, query, ctx.action_space)
         step("input_unmodified", check_input_unmodified, adapted[-1], query)
+        if has_state_dict(pretrained):
+            step("state_dict", check_state_dict, factory, pretrained, one_shot, query, ctx.device, zero_shot)
+        else:
+            report.skipped.append("state_dict")
         if zero_shot:
             step("zero_shot", check_zero_shot, pretrained, query, ctx.action_space)
             step("deepcopy", check_deepcopy, pretrained, query[:64])
@@ -615,8 +685,26 @@ def check_method(method: type | str | Callable[[], Any], *, config: Any = None,
 
 
 __all__ = [
-    "ATOL", "CheckData", "CheckReport", "MethodCheckError", "check_action_range", "check_adapt",
-    "check_batch_independence", "check_deepcopy", "check_determinism", "check_finite", "check_input_unmodified",
-    "check_method", "check_no_carry_over", "check_pickle", "check_predict_shapes", "check_pretrain", "check_protocol",
-    "check_zero_shot", "global_rng", "make_check_data",
+    "ATOL",
+    "CheckData",
+    "CheckReport",
+    "MethodCheckError",
+    "check_action_range",
+    "check_adapt",
+    "check_batch_independence",
+    "check_config_ranges",
+    "check_deepcopy",
+    "check_determinism",
+    "check_finite",
+    "check_input_unmodified",
+    "check_method",
+    "check_no_carry_over",
+    "check_pickle",
+    "check_predict_shapes",
+    "check_pretrain",
+    "check_protocol",
+    "check_state_dict",
+    "check_zero_shot",
+    "global_rng",
+    "make_check_data",
 ]

@@ -36,6 +36,12 @@ class BCConfig:
     batch_size: int = 256
     """Minibatch size. The paper gives none; 256 is SB3 SAC's batch size, so a 1-shot support (1000
     samples) gives 4 steps per epoch and 80 in all, a 50-shot support 196 per epoch."""
+    fused_adam: bool = False
+    """Use torch's fused Adam kernel (one pass over the parameters, several times faster than the
+    default single-tensor Adam on a CPU). The same update up to float rounding, but not bitwise, and
+    BC's many Adam steps amplify rounding differences, so off by default: stored results keep the
+    default Adam's numbers. :func:`fsbench.batched.fit_batch` honours it too (bitwise equal to ``fit``
+    either way)."""
 
     def milestone_epochs(self) -> list[int]:
         """Epoch indices (0-based, after which the lr drops): 20 epochs -> [10, 15]; 50 -> [25, 37]."""
@@ -49,6 +55,13 @@ class FitResult:
     losses: list[float]
     lrs: list[float]
     steps: int
+
+
+def optimizer(params: list[torch.Tensor], config: BCConfig) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.MultiStepLR]:
+    """``config``'s Adam (L2 weight decay added to the gradient) over ``params`` and its per-epoch lr
+    schedule: the one place both :func:`fit` and :func:`fsbench.batched.fit_batch` build them."""
+    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=config.fused_adam or None)
+    return opt, torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
 
 
 def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | torch.Tensor, config: BCConfig,
@@ -67,8 +80,7 @@ def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | to
     if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
         raise ValueError(f"fit expects obs (N, d) and actions (N, a); got {tuple(x.shape)} and {tuple(y.shape)}")
     trainable = list(params) if params is not None else [p for p in net.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(trainable, lr=config.lr, weight_decay=config.weight_decay)
-    sched = torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
+    opt, sched = optimizer(trainable, config)
     gen = torch.Generator(device="cpu").manual_seed(derive_seed("fit", seed))
     losses, lrs, steps = [], [], 0
     n = len(x)

@@ -21,7 +21,16 @@ from click.testing import CliRunner
 
 from fsbench import builder
 from fsbench.builder import build, build_unit, checkpoint_steps, read_progress, rollout_seed, unit_complete
-from fsbench.store import MANIFEST, POLICY, POLICY_SB3, TRAJECTORIES, VARIANT_XML, Store, sha256_file
+from fsbench.store import (
+    MANIFEST,
+    POLICY,
+    POLICY_SB3,
+    TRAJECTORIES,
+    VARIANT_XML,
+    Store,
+    sha256_file,
+    write_manifest_file,
+)
 from fsbench.suite import Suite, get_suite
 
 TINY_KEYS = ["Hopper/base", "Hopper/massinc-200-torsogeom", "Hopper/jointdec-50-thighjoint",
@@ -251,7 +260,7 @@ def test_cli_build_failure_exits_1(built_tiny, tmp_path: Path) -> None:
     m = json.loads((unit_dir / MANIFEST).read_text())
     m["unit_config_hash"] = "f" * 64
     del m["evaluation"]  # incomplete, so the builder has to look at it
-    (unit_dir / MANIFEST).write_text(json.dumps(m))
+    write_manifest_file(unit_dir / MANIFEST, {k: v for k, v in m.items() if k != "manifest_sha256"})  # as fsbench writes it
     res = _cli("data", "build", "--suite", "tiny", "--root", str(root), "--only", "Hopper/lengthdec-50-footgeom",
                "--no-progress")
     assert res.exit_code == 1, res.output

@@ -65,7 +65,7 @@ def write_unit(store: Store, unit: Unit, traj: Trajectories, zip_bytes: bytes | 
 
     from fsbench.policy import from_sb3_actor, save_weights
 
-    manifest: dict = {"suite": store.suite.name, "unit": unit.key}
+    manifest: dict = {"suite": store.suite.name, "unit": unit.key, "unit_config_hash": store.suite.unit_config_hash(unit)}
     store.put_file(unit, TRAJECTORIES, traj.to_bytes(), manifest)
     if unit.variant is not None:
         store.put_file(unit, VARIANT_XML, variant_xml(unit.variant).encode(), manifest)
@@ -147,7 +147,14 @@ def test_export_import_round_trip_is_exact(source_store: Store, tmp_path: Path, 
         assert np.isnan(b.rewards).all() and not b.terminated.any() and not b.truncated.any()
         assert (b.reset_seeds == -1).all()
     assert store.verified_path(TARGET, VARIANT_XML).read_bytes() == variant_xml(TARGET.variant).encode()
-    assert store.verified_path(BASE, POLICY_SB3).read_bytes() == sac_zip
+    # the stored zip is rebuilt from the weights (never the release's bytes), and SB3 loads it to the same actor
+    from stable_baselines3 import SAC
+
+    stored = store.verified_path(BASE, POLICY_SB3)
+    assert stored.read_bytes() != sac_zip
+    obs0 = source_store.load_trajectories(BASE).obs[0]
+    np.testing.assert_allclose(SAC.load(stored, device="cpu").predict(obs0, deterministic=True)[0],
+                               source_store.load_policy(BASE).act(obs0), atol=1e-6)
     obs = source_store.load_trajectories(BASE).obs[0]
     np.testing.assert_array_equal(store.load_policy(BASE).act(obs), source_store.load_policy(BASE).act(obs))
     assert store.verify() == []  # the target has no policy: not a problem for imported data

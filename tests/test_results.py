@@ -334,3 +334,60 @@ def test_exports_complete(store: ResultsStore, tmp_path: Path) -> None:
     assert rows[0]["query_loss"] == "0.25" and rows[0]["run_device"] == "cpu"
     assert rows[1]["status"] == "error" and rows[1]["query_loss"] == "" and rows[1]["error"] == "RuntimeError: boom"
     assert [CellResult.from_dict(r) for r in rows] == store.cells()
+
+
+_SCHEMA_V1_CELLS = """
+CREATE TABLE runs (run_id TEXT PRIMARY KEY, fsbench_version TEXT NOT NULL, git_commit TEXT, method TEXT NOT NULL,
+    method_config TEXT NOT NULL, config_hash TEXT NOT NULL, suite TEXT NOT NULL, manifest_hash TEXT NOT NULL,
+    package_versions TEXT NOT NULL, device TEXT NOT NULL, command TEXT NOT NULL, started_at TEXT, finished_at TEXT);
+CREATE TABLE cells (id INTEGER PRIMARY KEY, method TEXT NOT NULL, suite TEXT NOT NULL, env TEXT NOT NULL,
+    fold TEXT NOT NULL, variant TEXT NOT NULL, shots INTEGER NOT NULL, seed INTEGER NOT NULL,
+    config_hash TEXT NOT NULL, status TEXT NOT NULL CHECK (status IN ('ok', 'error')), query_loss REAL,
+    adapt_time_s REAL, reward REAL, target_reward REAL, normalized_reward REAL, error TEXT,
+    run_id TEXT NOT NULL REFERENCES runs(run_id), started_at TEXT, finished_at TEXT,
+    UNIQUE (method, suite, env, fold, variant, shots, seed, config_hash));
+INSERT INTO runs VALUES ('r1', '0.1.0', 'abc', 'finetune', '{}', 'h', 'tiny', 'm', '{}', 'cpu', 'cmd', NULL, NULL);
+INSERT INTO cells (method, suite, env, fold, variant, shots, seed, config_hash, status, query_loss, run_id)
+    VALUES ('finetune', 'tiny', 'Hopper', 'mass', 'v0', 10, 0, 'h', 'ok', 0.25, 'r1');
+"""
+
+
+def test_schema_1_store_is_migrated_in_place(tmp_path: Path) -> None:
+    """A store written by schema 1 opens, is upgraded, keeps its cells (without per-trajectory losses)."""
+    path = tmp_path / "old.sqlite"
+    conn = sqlite3.connect(path)
+    conn.executescript(_SCHEMA_V1_CELLS)
+    conn.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+    conn.execute("PRAGMA user_version = 1")
+    conn.commit()
+    conn.close()
+    with ResultsStore(path, create=False) as s:
+        assert s.schema_version == SCHEMA_VERSION == 2
+        [old] = s.cells()
+        assert old.query_loss == 0.25 and old.trajectory_losses is None and old.zero_action_loss is None
+        assert old.normalized_query_loss is None
+        new = replace(old, key=replace(old.key, seed=1), zero_action_loss=0.5, random_reward=-3.0, reward=50.0,
+                      target_reward=100.0, trajectory_losses=(0.2, 0.3), trajectory_zero_losses=(0.4, 0.6))
+        s.record(new)
+    with ResultsStore(path, create=False) as s:  # reopening does not migrate twice
+        cells = s.cells()
+        assert cells[1] == new and cells[1].normalized_query_loss == 0.5
+        assert cells[1].normalized_return == pytest.approx((50 + 3) / (100 + 3))
+        [_, row] = s.export_rows()
+        assert row["trajectory_losses"] == [0.2, 0.3]  # a JSON array in exports, not JSON text
+
+
+def test_trajectory_losses_roundtrip_exports(store: ResultsStore, tmp_path: Path) -> None:
+    store.start_run(make_run("r1"))
+    cell = replace(make_cell(make_key(), "r1"), trajectory_losses=[0.1, 1 / 3], trajectory_zero_losses=(0.5, 0.25),
+                   zero_action_loss=0.375)
+    assert cell.trajectory_losses == (0.1, 1 / 3)  # lists become tuples: cells stay hashable
+    store.record(cell)
+    [back] = store.cells()
+    assert back.trajectory_losses == (0.1, 1 / 3) and back.trajectory_zero_losses == (0.5, 0.25)
+    data = json.loads(store.export_json(tmp_path / "out.json").read_text())
+    assert data["cells"][0]["trajectory_losses"] == [0.1, 1 / 3]
+    assert [CellResult.from_dict(r) for r in data["cells"]] == store.cells()
+    with store.export_csv(tmp_path / "out.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [CellResult.from_dict(r) for r in rows] == store.cells()

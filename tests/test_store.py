@@ -120,8 +120,11 @@ def test_unit_never_built(built_tiny, tmp_path: Path) -> None:
 
 
 def test_manifest_file_entry_that_lies_about_the_hash(built_tiny, tmp_path: Path) -> None:
-    """A manifest edited by hand (hash of another file) fails like a corrupt file."""
+    """A manifest edited by hand (hash of another file) is caught by its own checksum; resealed by a
+    tool that knows the format, the lie still fails like a corrupt file."""
     import json
+
+    from fsbench.store import write_manifest_file
 
     root = built_tiny.copy(tmp_path / "tiny")
     store = _store(root)
@@ -129,7 +132,10 @@ def test_manifest_file_entry_that_lies_about_the_hash(built_tiny, tmp_path: Path
     m = store.manifest(unit)
     assert m is not None
     m["files"][POLICY]["sha256"] = "0" * 64
-    (store.unit_dir(unit) / MANIFEST).write_text(json.dumps(m))
+    (store.unit_dir(unit) / MANIFEST).write_text(json.dumps({**m, "manifest_sha256": "1" * 64}))
+    with pytest.raises(DataError, match="was modified after fsbench wrote it"):
+        store.load_policy(unit)
+    write_manifest_file(store.unit_dir(unit) / MANIFEST, m)
     with pytest.raises(DataError, match="does not match the manifest"):
         store.load_policy(unit)
 

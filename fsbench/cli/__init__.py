@@ -1,7 +1,8 @@
 """The ``fsbench`` command line: one click group, one module per command family.
 
 ``fsbench variants ...`` (variants.py), ``fsbench data ...`` (data.py), ``fsbench methods ...``
-(methods.py), ``fsbench run`` (run.py), ``fsbench leaderboard`` (leaderboard.py). Every
+(methods.py), ``fsbench run`` (run.py), ``fsbench leaderboard`` (leaderboard.py), ``fsbench report``
+(report.py), ``fsbench compare`` (compare.py). Every
 :class:`~fsbench.errors.FsbenchError` is printed as a one-line error (exit code 2), without a traceback.
 """
 
@@ -22,6 +23,8 @@ _COMMANDS = {
     "run": "fsbench.cli.run:run",
     "leaderboard": "fsbench.cli.leaderboard:leaderboard",
     "gate": "fsbench.cli.gate:gate",
+    "report": "fsbench.cli.report:report",
+    "compare": "fsbench.cli.compare:compare",
 }
 
 

@@ -10,11 +10,16 @@ convert to and from the official iMuJoCo release layout (:mod:`fsbench.imujoco_f
 raise :class:`~fsbench.errors.FsbenchError`; commands whose outcome is "something is wrong" (a unit
 failed to build, a checksum does not match) exit with status 1 via :class:`SystemExit`, which, unlike
 ``ctx.exit``, also sets the process status under the non-standalone ``fsbench.cli.main``.
+
+``status`` tells a dead build at once: a build's ``progress.json`` records its pid, the pid's start
+time and the host, so a build whose process is gone from this host is ``interrupted`` (with the
+command that resumes it) the moment it dies; only a build on another host (a Ray worker) falls back
+to the age of its last report (:data:`STALE_AFTER_S`). ``--suite`` names are checked before any path
+is built from them (:func:`fsbench.suite.check_suite_name`).
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from pathlib import Path
@@ -25,11 +30,11 @@ import click
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
 from fsbench.paths import shipped_dir
 from fsbench.store import MANIFEST, TRAJECTORIES, Store
-from fsbench.suite import Suite, Unit, get_suite, suite_names
+from fsbench.suite import Suite, Unit, check_suite_name, get_suite, suite_names
 
 ROOT_HELP = "Store root of the suite (default: <data home>/suites/<suite>; FSBENCH_HOME sets the data home)."
 STALE_AFTER_S = 300.0
-"""A progress report older than this, from a process not alive on this machine, counts as interrupted."""
+"""A progress report from another host (whose pid cannot be checked here) older than this counts as interrupted."""
 
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -39,6 +44,7 @@ def resolve_suite(name: str, root: str | Path | None = None) -> Suite:
     """A shipped suite by name, else a suite imported into ``root`` (or the data home) under that name."""
     from fsbench.imujoco_format import load_imported_suite
 
+    check_suite_name(name)
     try:
         return get_suite(name)
     except UnknownNameError as exc:
@@ -71,20 +77,18 @@ def _fmt_duration(seconds: Any) -> str:
 
 
 def _alive(progress: dict[str, Any]) -> bool:
-    """Whether the worker that wrote ``progress`` looks alive: its pid runs here, or it reported lately.
+    """Whether the worker that wrote ``progress`` is alive: its pid on this host decides at once
+    (:func:`fsbench.builder.progress_owner_alive`); a record from another host (a Ray worker) or from an
+    older fsbench (no host) counts as alive while it reported within :data:`STALE_AFTER_S`."""
+    from fsbench.builder import progress_owner_alive
 
-    A Ray worker on another host has a pid meaningless here, hence the freshness fallback.
-    """
-    pid = progress.get("pid")
-    if isinstance(pid, int) and pid > 0:
-        try:
-            os.kill(pid, 0)
-            return True
-        except ProcessLookupError:
-            pass
-        except PermissionError:
-            return True
-    return time.time() - float(progress.get("time", 0.0)) < STALE_AFTER_S
+    owner = progress_owner_alive(progress)
+    if owner is not None:
+        return owner
+    try:
+        return time.time() - float(progress.get("time", 0.0)) < STALE_AFTER_S
+    except (TypeError, ValueError):
+        return False
 
 
 def _where(store: Store, unit: Unit, manifest: dict[str, Any]) -> str:
@@ -111,13 +115,15 @@ def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
             TRAJECTORIES in manifest.get("files", {}) and store.has(unit, TRAJECTORIES)
             if isinstance(store, ImportedStore) else unit_complete(store, unit, verify=False))
     except DataError:
-        return "corrupt", [unit.key, "corrupt", "manifest.json is not valid JSON", "-", "-", "-", "-", "-"]
+        return "corrupt", [unit.key, "corrupt", "manifest.json unreadable or not this unit's (see data verify)",
+                           "-", "-", "-", "-", "-"]
     progress = read_progress(store, unit)
     detail = ""
     if complete:
         state = "imported" if isinstance(store, ImportedStore) else "built"
     elif progress is not None and progress.get("stage") != "done":
-        state = "in progress" if _alive(progress) else "interrupted"
+        alive = _alive(progress)
+        state = "in progress" if alive else "interrupted"
         stage = progress.get("stage", "?")
         if stage == "sac":
             detail = f"sac {progress.get('done', 0)}/{progress.get('total', '?')} steps"
@@ -126,6 +132,8 @@ def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
         ckpt = checkpoint_steps(store, unit)
         if ckpt:
             detail += f", checkpoint at {ckpt}"
+        if not alive and progress.get("host"):
+            detail += f", pid {progress.get('pid')} on {progress.get('host')} is gone"
     elif manifest is not None and store.rollouts_pending(unit) and unit_complete(store, unit, verify=False,
                                                                                  skip=(TRAJECTORIES,)):
         state, detail = "shipped", "rollouts regenerated on first use"
@@ -177,7 +185,25 @@ def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, add
                            f"`fsbench data import-imujoco {suite.source or 'DIR'} --suite {suite.name}`")
     if address and backend != "ray":
         raise FsbenchError("--address joins a Ray cluster: add --backend ray")
-    report = build(suite, backend=backend, workers=workers, only=only, root=root, address=address, progress=progress)
+    import shlex
+
+    from fsbench.backends import stop_on_signals
+    from fsbench.builder import BuildInterrupted
+
+    try:
+        with stop_on_signals():
+            report = build(suite, backend=backend, workers=workers, only=only, root=root, address=address,
+                           progress=progress)
+    except BuildInterrupted as stop:  # what was kept, and how to go on
+        steps = ", ".join(f"{k} at {n} SAC steps" if n else f"{k} before its first checkpoint"
+                          for k, n in stop.in_progress.items())
+        click.echo(f"Interrupted by {stop.signal}: the workers are stopped. {len(stop.built)} unit(s) built and stored; "
+                   f"{len(stop.in_progress)} in progress stopped (kept their last checkpoint{': ' + steps if steps else ''}); "
+                   f"{len(stop.queued_units)} queued unit(s) not started.", err=True)
+        argv = sys.argv[1:] if sys.argv[1:3] == ["data", "build"] else ["data", "build", "--suite", suite.name]
+        click.echo(f"Resume with: fsbench {shlex.join(argv)}  (finished units are skipped; SAC resumes from its "
+                   "checkpoint)", err=True)
+        sys.exit(stop.exit_code)
     click.echo(f"{suite.name}: {len(report.built)} built, {len(report.skipped)} skipped (already complete), "
                f"{len(report.failed)} failed in {_fmt_duration(report.wall_time_s)}")
     for key in report.built:
@@ -219,6 +245,10 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
     if shipped.is_dir():
         where += f"; shipped: {shipped}"
     click.echo(f"{suite.name}: {len(rows)} units: {', '.join(parts)} ({where})")
+    if counts.get("interrupted"):
+        root_arg = f" --root {root}" if root is not None else ""
+        click.echo(f"{counts['interrupted']} interrupted: their build process is gone. Resume with `fsbench data build "
+                   f"--suite {suite.name}{root_arg}` (SAC continues from its last checkpoint).")
 
 
 @data.command("verify")
@@ -231,6 +261,8 @@ def verify_cmd(suite_name: str, root: Path | None) -> None:
     units = suite.units()
     problems = store.verify(units)
     pending = [u for u in units if store.rollouts_pending(u)]
+    bad_units = {p.unit for p in problems}
+    unsealed = [u for u in units if u.key not in bad_units and not store.manifest_sealed(u)]
     for p in problems:
         click.echo(str(p))
     note = ""
@@ -238,6 +270,9 @@ def verify_cmd(suite_name: str, root: Path | None) -> None:
         note = (f"; the rollouts of {len(pending)} shipped units are not generated yet (`fsbench run` regenerates "
                 f"them on first use, `fsbench data build --suite {suite.name}` now; both check them against the "
                 "shipped sha256)")
+    if unsealed:
+        note += (f"; {len(unsealed)} manifests carry no checksum of their own (written by an older fsbench; sealed "
+                 "when fsbench next rewrites them)")
     if problems:
         bad = len({p.unit for p in problems})
         click.echo(f"{len(problems)} problem(s) in {bad} of {len(units)} units of {suite.name}{note}")

@@ -13,6 +13,7 @@ import click
 
 from fsbench.errors import DataError, UnknownNameError
 from fsbench.leaderboard import render_csv, render_json, render_markdown, write_leaderboards
+from fsbench.report import write_cell_files
 from fsbench.results import CellResult, ResultsStore, RunRecord
 
 
@@ -68,7 +69,7 @@ def header_lines(
     "--write",
     "write_dir",
     type=click.Path(path_type=Path, file_okay=False),
-    help="Write <env>.md, overall.md, README.md and scores.json into this directory.",
+    help="Write <env>.md, overall.md, README.md, scores.json, cells.csv and cells.json into this directory.",
 )
 def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Path | None) -> None:
     """Aggregate the finished cells of a results store into per-env and overall leaderboards."""
@@ -77,12 +78,14 @@ def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Pa
     with ResultsStore(results, create=False) as store:
         cells = store.cells()
         runs = store.runs()
+        rows = store.export_rows() if write_dir is not None else []
     if methods:
         known = sorted({c.key.method for c in cells})
         missing = [m for m in methods if m not in known]
         if missing:
             raise UnknownNameError("method in the results", missing[0], known)
         cells = [c for c in cells if c.key.method in methods]
+        rows = [r for r in rows if r["method"] in methods]
     if not any(c.status == "ok" for c in cells):
         raise DataError("no finished (status ok) cells to rank", results)
     args = ["fsbench leaderboard", f"--results {results}", *(f"--method {m}" for m in methods)]
@@ -90,10 +93,13 @@ def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Pa
         rendered_by = " ".join([*args, f"--write {write_dir}"])
         for path in write_leaderboards(cells, write_dir, lambda shown: header_lines(runs, shown, results, rendered_by)):
             click.echo(str(path))
+        # The per-cell results (with per-trajectory losses and provenance), so every statistic can be recomputed.
+        for path in write_cell_files(rows, runs, write_dir, header_lines(runs, cells, results, rendered_by)):
+            click.echo(str(path))
         return
     lines = header_lines(runs, cells, results, " ".join(args + ([f"--format {fmt}"] if fmt != "md" else [])))
     if fmt == "md":
-        text = render_markdown(cells, header_lines=lines)
+        text = render_markdown(cells, header_lines=lines, intervals=True)
     elif fmt == "csv":
         text = render_csv(cells)
     else:

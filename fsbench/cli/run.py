@@ -8,7 +8,9 @@ from pathlib import Path
 
 import click
 
+from fsbench.backends import stop_on_signals
 from fsbench.errors import FsbenchError
+from fsbench.runner import DEFAULT_TASK_TIMEOUT_S, RunInterrupted
 
 MAX_FAILURES_SHOWN = 20
 """Failed cells named one per line at the end of ``fsbench run`` (the rest are counted)."""
@@ -60,6 +62,28 @@ def _method_config(items: tuple[str, ...], methods: tuple[str, ...]) -> dict[str
     return out
 
 
+def _report_stop(stop: RunInterrupted) -> None:
+    """What an interrupted run kept, and the command that completes it."""
+    kept = stop.kept_ok + stop.kept_error
+    running = f"stopped {len(stop.running)} running task(s)" if stop.running else "no task was running"
+    click.echo(f"Interrupted by {stop.signal}: {running}; {len(stop.queued)} queued task(s) not started. "
+               "The workers are stopped.", err=True)
+    click.echo(f"Kept {kept} cell(s) finished by this run ({stop.kept_ok} ok, {stop.kept_error} failed) in "
+               f"{stop.results}; {stop.skipped} were done before; {stop.cells - kept} cell(s) left.", err=True)
+    click.echo(f"Resume with: {stop.command or 'the same command'}  (finished cells are skipped)", err=True)
+
+
+def _check_output_paths(results: Path) -> Path:
+    """The leaderboard path of ``results``, after refusing a results or leaderboard path that is a
+    directory: found before any cell runs, not after every cell was computed."""
+    out = leaderboard_path(results)
+    for path, what, option in ((results, "results store", "--results"), (out, "leaderboard", "--results")):
+        if path.is_dir():
+            raise FsbenchError(f"the {what} path {path} is a directory; remove or rename it, or pass another "
+                               f"{option} PATH (the leaderboard is written next to the store, suffix .md)")
+    return out
+
+
 @click.command()
 @click.option("--method", "methods", required=True, help="Comma-separated method names (see `fsbench methods list`).")
 @click.option("--shots", default="0,1,10,25,50", show_default=True, help="Comma-separated numbers of support trajectories.")
@@ -79,23 +103,34 @@ def _method_config(items: tuple[str, ...], methods: tuple[str, ...]) -> dict[str
 @click.option("--method-config", "method_config", multiple=True, metavar="[METHOD.]KEY=VALUE",
               help="Override a hyperparameter of the methods (repeatable).")
 @click.option("--force", is_flag=True, help="Redo cells that are already in the results store.")
+@click.option("--timeout", default=DEFAULT_TASK_TIMEOUT_S, show_default=True, type=click.FloatRange(min=0),
+              metavar="SECONDS",
+              help="Time limit of one task (a pretraining, or one variant's evaluation over all its shots): a task "
+                   "that runs longer is killed and its cells are recorded as errors; 0: no limit.")
 @click.option("--root", default=None, help="Data root of the suite (default: the data home / shipped data).")
 def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | None, seeds: int, episodes: int,
         workers: int | None, backend: str, address: str | None, device: str, results_path: Path | None,
-        method_config: tuple[str, ...], force: bool, root: str | None) -> None:
+        method_config: tuple[str, ...], force: bool, timeout: float, root: str | None) -> None:
     """Adapt and score METHODS on every (variant, shots, seed) cell of a suite; print the leaderboard.
 
     Rerunning the same command completes only the missing cells. The leaderboard is written next to
     the results store (``<results>.md``); ``fsbench leaderboard --results PATH`` renders it again.
+
+    Every task runs in a worker process: a method that crashes its worker, hangs past --timeout or
+    opens data it must not see fails only its own cells. Ctrl-C or SIGTERM stops the workers at once,
+    keeps every finished cell and prints the command that resumes the run (exit status 130 / 143).
     """
     import os
 
+    from fsbench.cli.leaderboard import header_lines
     from fsbench.leaderboard import render_markdown
     from fsbench.results import ResultsStore
-    from fsbench.runner import RunConfig
+    from fsbench.runner import RunConfig, no_methods_message
     from fsbench.runner import run as run_grid
 
     names = _csv(methods) or ()
+    if not names:
+        raise FsbenchError(no_methods_message(methods))
     if device == "cuda":
         import torch
 
@@ -105,18 +140,31 @@ def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | 
         methods=names, suite=suite, shots=_shots(shots), seeds=seeds, envs=_csv(envs), variants=_csv(variants),
         episodes=episodes, workers=workers or max(1, os.cpu_count() or 1), backend=backend, address=address,
         device=device, results=results_path or Path("results") / f"{suite}.sqlite", force=force,
-        method_config=_method_config(method_config, names), store_root=root,
+        method_config=_method_config(method_config, names), store_root=root, timeout=timeout or None,
         command="fsbench " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["run"] else "",
     )
-    summary = run_grid(config)
+    out = _check_output_paths(config.results)
+    try:
+        with stop_on_signals():
+            summary = run_grid(config)
+    except RunInterrupted as stop:
+        _report_stop(stop)
+        sys.exit(stop.exit_code)
     with ResultsStore(config.results) as store:
         cells = store.cells(suite=suite)
+        runs = store.runs()
     cells = [c for c in cells if c.key.method in names]
-    table = render_markdown(cells, title=f"fsbench {suite}: query loss (MSE), mean ± std over variants and seeds (cells)")
-    out = leaderboard_path(config.results)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(table)
+    # The same provenance header as `fsbench leaderboard --write`: the runs behind these cells, rendered by this run.
+    provenance = header_lines(runs, cells, config.results, config.command or "fsbench run")
+    table = render_markdown(cells, title=f"fsbench {suite}: query loss (MSE), mean ± std over variants and seeds (cells)",
+                            header_lines=provenance)
     click.echo(table)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(table)
+    except OSError as exc:  # the cells are safe in the store: say how to render the table again
+        raise FsbenchError(f"could not write the leaderboard {out} ({exc.strerror or exc}); the cells are saved in "
+                           f"{config.results}: render it with `fsbench leaderboard --results {config.results}`") from exc
     click.echo(f"{summary['ok']} cells ok, {summary['error']} failed, {summary['skipped']} already done; "
                f"{summary['wall_time_s']:.0f} s. Results: {config.results}; leaderboard: {out}")
     if summary["error"]:

@@ -6,7 +6,7 @@ Every method imitates with one :class:`~fsbench.policy.PolicyNetwork` and adapts
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -14,8 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from fsbench.method import PretrainContext, Support
+from fsbench.method import PretrainContext, Support, check_config, ranged
 from fsbench.policy import PolicyNetwork
+from fsbench.batched import fit_batch, predict_stacked
 from fsbench.training import BCConfig, FitResult, fit
 
 
@@ -24,23 +25,30 @@ class AdaptationConfig:
     """The paper's adaptation protocol (Setup), the same for all five methods and every K >= 1.
 
     Each method's ``Config`` extends this, so ``--method-config adapt_epochs=...`` works for all of
-    them and the values enter every result's config hash.
+    them and the values enter every result's config hash. Every field declares its range
+    (:func:`fsbench.method.ranged`) and ``__post_init__`` checks it, so ``adapt_epochs=-5`` or
+    ``adapt_lr=nan`` is refused before any cell runs. ``adapt_epochs=0`` is allowed: K-shot cells then
+    score the pretrained (or, for Scratch, freshly initialised) network, an ablation whose config
+    hash keeps it apart from the paper's 20 epochs.
     """
 
-    adapt_epochs: int = 20
+    adapt_epochs: int = ranged(20, ge=0)
     """Passes over the support (paper, Setup: 20 epochs)."""
-    adapt_lr: float = 1e-3
+    adapt_lr: float = ranged(1e-3, gt=0)
     """Initial Adam learning rate (paper, Setup: 1e-3)."""
-    adapt_weight_decay: float = 1e-5
+    adapt_weight_decay: float = ranged(1e-5, ge=0)
     """Adam weight decay (paper, Setup: 1e-5)."""
-    adapt_milestones: tuple[float, ...] = (0.5, 0.75)
+    adapt_milestones: tuple[float, ...] = ranged((0.5, 0.75), ge=0, le=1)
     """Fractions of the epochs after which the lr is halved (paper, Setup: 50 % and 75 %; 20 epochs ->
     lr 1e-3 in epochs 0-9, 5e-4 in 10-14, 2.5e-4 in 15-19)."""
-    adapt_batch_size: int = 256
+    adapt_batch_size: int = ranged(256, ge=1)
     """Minibatch size (the paper gives none). 256 is SB3 SAC's batch size and BCConfig's default: a
     1-shot support (1000 samples) gets 4 Adam steps per epoch, 80 in all; 50-shot gets 196 per epoch.
     Full-batch would leave 1-shot with only 20 steps; much smaller batches multiply the step count
     (and CPU time) at high shots."""
+
+    def __post_init__(self) -> None:
+        check_config(self)
 
     def adaptation(self) -> BCConfig:
         """The adaptation schedule as a :class:`fsbench.training.BCConfig`."""
@@ -65,6 +73,12 @@ class PolicyMethod:
     Subclasses set ``net`` in :meth:`pretrain`; they may override :meth:`trainable_parameters` (what
     adaptation trains) and :meth:`prepare_adaptation` (what happens to ``net`` before it is trained).
     The runner deep-copies the pretrained method for each task, so ``adapt`` may change ``net`` in place.
+    :meth:`adapt_batch` / :meth:`predict_batch` (:class:`fsbench.method.BatchAdaptable`) do the same
+    for many copies at once with stacked parameters; they call the same hooks.
+
+    The pretrained state is tensors only (:meth:`state_dict` / :meth:`load_state_dict`, the optional
+    :class:`fsbench.method.StatefulMethod` protocol), so the runner caches it as safetensors; a
+    subclass that keeps more pretrained state extends both.
     """
 
     Config: ClassVar[type] = AdaptationConfig
@@ -86,6 +100,21 @@ class PolicyMethod:
     def prepare_adaptation(self, support: Support) -> None:
         """Hook run before the support is fitted (Scratch draws a fresh network here)."""
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The pretrained network: its tensors under ``net.``, its layer sizes under ``net_shape``."""
+        net = self.network
+        state = {f"net.{k}": v for k, v in net.state_dict().items()}
+        state["net_shape"] = torch.tensor([net.obs_dim, *net.hidden, net.act_dim], dtype=torch.int64)
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        """Rebuild the network :meth:`state_dict` describes, on the device its tensors are on."""
+        shape = [int(x) for x in state["net_shape"].tolist()]
+        net = PolicyNetwork(shape[0], shape[-1], shape[1:-1])
+        net.load_state_dict({k.removeprefix("net."): v for k, v in state.items() if k.startswith("net.")})
+        self.device = str(state["net_shape"].device)
+        self.net = net.to(self.device).eval()
+
     @property
     def network(self) -> PolicyNetwork:
         if self.net is None:
@@ -100,9 +129,40 @@ class PolicyMethod:
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions ``(N, obs_dim)`` -> ``(N, act_dim)`` float32 in ``[-1, 1]``; ``obs`` is not modified."""
+        x = self._query(obs)
+        self.network.eval()
+        return self.network.act(x)
+
+    def _query(self, obs: np.ndarray) -> np.ndarray:
         net = self.network
         x = np.asarray(obs, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != net.obs_dim:
             raise ValueError(f"{type(self).__name__}.predict expects obs of shape (N, {net.obs_dim}), got {x.shape}")
-        net.eval()
-        return net.act(x)
+        return x
+
+    @classmethod
+    def adapt_batch(cls, methods: Sequence[PolicyMethod], supports: Sequence[Support]) -> None:
+        """``methods[i].adapt(supports[i])`` for all ``i`` at once (:class:`fsbench.method.BatchAdaptable`):
+        the same hooks, then :func:`fsbench.batched.fit_batch`, bitwise equal to ``fit`` on the CPU."""
+        if len(methods) != len(supports):
+            raise ValueError(f"{cls.__name__}.adapt_batch: {len(methods)} methods for {len(supports)} supports")
+        if not methods:
+            return
+        schedules = {m.config.adaptation() for m in methods}
+        if len(schedules) != 1:
+            raise ValueError(f"{cls.__name__}.adapt_batch: the methods have {len(schedules)} different adaptation "
+                             "configs; batch copies of one pretrained method only")
+        for method, support in zip(methods, supports, strict=True):
+            method.prepare_adaptation(support)
+        results = fit_batch([m.network for m in methods], [s.obs for s in supports], [s.actions for s in supports],
+                            schedules.pop(), [s.seed for s in supports], [m.trainable_parameters() for m in methods])
+        for method, result in zip(methods, results, strict=True):
+            method.fit_result = result
+
+    @classmethod
+    def predict_batch(cls, methods: Sequence[PolicyMethod], obs: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """``[methods[i].predict(obs[i]) ...]`` as stacked forwards (:func:`fsbench.batched.predict_stacked`)."""
+        if len(methods) != len(obs):
+            raise ValueError(f"{cls.__name__}.predict_batch: {len(methods)} methods for {len(obs)} observation arrays")
+        queries = [m._query(o) for m, o in zip(methods, obs, strict=True)]
+        return predict_stacked([m.network for m in methods], queries)

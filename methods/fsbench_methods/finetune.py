@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+import torch
 from torch import nn
 
 from fsbench.method import PretrainContext
@@ -44,6 +45,10 @@ class HeadFineTuning(FineTuning):
     def pretrain(self, ctx: PretrainContext) -> None:
         super().pretrain(ctx)
         self.network.body.requires_grad_(False)
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self.network.body.requires_grad_(False)  # requires_grad is not part of a state dict
 
     def trainable_parameters(self) -> Iterable[nn.Parameter]:
         return self.network.head.parameters()

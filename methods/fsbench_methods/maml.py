@@ -15,7 +15,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, grad, grad_and_value, vmap
 
-from fsbench.method import PretrainContext, TrainingTask
+from fsbench.method import PretrainContext, TrainingTask, ranged
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed, rng
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
@@ -112,31 +112,31 @@ class MAML(PolicyMethod):
     class Config(AdaptationConfig):
         """Meta-training hyperparameters (paper, App. "Meta-Learning") plus the shared adaptation protocol."""
 
-        meta_iterations: int = 300
+        meta_iterations: int = ranged(300, ge=0)
         """Outer (meta-optimiser) steps. The paper gives none. 300 keeps pretraining near one CPU-core
         minute per (env, fold, seed) on the mini suite (about 0.15-0.2 s per meta-batch of 100 tasks
         with 64 + 64 samples each; independent of the data size, since tasks are sampled)."""
-        meta_batch_size: int = 100
+        meta_batch_size: int = ranged(100, ge=1)
         """Tasks per meta-batch (paper: 100)."""
-        inner_lr: float = 0.01
+        inner_lr: float = ranged(0.01, gt=0)
         """Inner SGD learning rate (paper: 0.01)."""
-        inner_steps: int = 1
+        inner_steps: int = ranged(1, ge=0)
         """Inner SGD steps per task (paper: 1-step MAML, as for regression in Finn et al. 2017)."""
-        meta_lr: float = 1e-3
+        meta_lr: float = ranged(1e-3, gt=0)
         """Adam meta-optimiser learning rate (paper: 0.001); no weight decay (the paper names none)."""
-        meta_shots: int = 10
+        meta_shots: int = ranged(10, ge=1)
         """Support trajectories per meta-training task; the rest of the variant's trajectories are its
         query (the paper gives none). 10 is the middle of the evaluated shots (1, 10, 25, 50), and
         leaves 90 query trajectories per mini-suite variant."""
-        support_samples: int = 64
+        support_samples: int = ranged(64, ge=1)
         """Steps drawn from a task's support trajectories for its inner step (the paper gives none; its
         trajectories are 1000 steps, too many for 100 tasks per meta-batch). 64 random steps from 10
         trajectories give an inner gradient from many states at a fraction of the cost; 128 would cost
         about 1.4x per meta-step on a CPU core for a marginally less noisy inner step."""
-        query_samples: int = 64
+        query_samples: int = ranged(64, ge=1)
         """Steps drawn from a task's query trajectories for its outer loss (the paper gives none):
         100 tasks x 64 = 6400 query samples per meta-gradient."""
-        init: str = "glorot"
+        init: str = ranged("glorot", choices=("glorot", "base"))
         """Meta-parameter initialisation: ``glorot`` (default; drawn from the pretrain seed) or ``base``
         (the suite's base SAC actor). The paper does not say; Glorot keeps Meta-Learning a baseline
         that learns only from the task distribution, separate from online pretraining, which is how
@@ -158,6 +158,13 @@ class MAML(PolicyMethod):
                               ctx.device)
         # meta_losses: each meta-batch's mean post-adaptation query loss (a diagnostic, not used by adapt).
         self.net, self.meta_losses = meta_train(net, sampler, cfg, rng("maml", "tasks", ctx.seed))
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {**super().state_dict(), "meta_losses": torch.tensor(self.meta_losses, dtype=torch.float64)}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self.meta_losses = state["meta_losses"].cpu().tolist()  # float64: the Python floats exactly
 
 
 def meta_train(net: PolicyNetwork, sampler: TaskSampler, cfg: MAML.Config,

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-from fsbench.method import PretrainContext
+from fsbench.method import PretrainContext, ranged
 from fsbench.seeding import derive_seed
 from fsbench.training import BCConfig, FitResult, fit
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
@@ -20,16 +22,16 @@ class MultiTask(PolicyMethod):
     class Config(AdaptationConfig):
         """Pretraining schedule (paper, App. "Multi-Task") plus the shared adaptation protocol."""
 
-        pretrain_epochs: int = 50
+        pretrain_epochs: int = ranged(50, ge=0)
         """Passes over the pooled training data (paper: 50)."""
-        pretrain_lr: float = 0.01
+        pretrain_lr: float = ranged(0.01, gt=0)
         """Initial Adam learning rate (paper: 0.01)."""
-        pretrain_milestones: tuple[float, ...] = (0.5, 0.74)
+        pretrain_milestones: tuple[float, ...] = ranged((0.5, 0.74), ge=0, le=1)
         """Fractions of the epochs after which the lr is halved: 50 epochs -> after epochs 25 and 37
         (paper: "divided by half at 25 and 37 epochs"; 0.75 would give 37 too, 0.74 states it exactly)."""
-        pretrain_weight_decay: float = 1e-5
+        pretrain_weight_decay: float = ranged(1e-5, ge=0)
         """Adam weight decay (the paper names none for Multi-Task; the adaptation protocol's 1e-5)."""
-        pretrain_batch_size: int = 1024
+        pretrain_batch_size: int = ranged(1024, ge=1)
         """Minibatch size (the paper gives none). A mini-suite fold pools ~3 variants x 100 x 1000 =
         300k samples, so 50 epochs are 15M samples: ~59k Adam steps at 256 but ~15k at 1024, which
         runs ~1.9x faster on a CPU core (measured on one loaded core: ~2.5 min vs ~4.6 min per (env,
@@ -50,6 +52,21 @@ class MultiTask(PolicyMethod):
         self.net = glorot_network(obs.shape[1], actions.shape[1], derive_seed("multitask", "init", ctx.seed), ctx.device)
         self.pretrain_result: FitResult = fit(self.net, obs, actions, self.pretraining(),
                                               seed=derive_seed("multitask", "pretrain", ctx.seed))
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        result = self.pretrain_result
+        return {**super().state_dict(),
+                "pretrain_losses": torch.tensor(result.losses, dtype=torch.float64),
+                "pretrain_lrs": torch.tensor(result.lrs, dtype=torch.float64),
+                "pretrain_steps": torch.tensor(result.steps, dtype=torch.int64),
+                # the pooled variants' keys, as UTF-8 JSON bytes (safetensors holds tensors only)
+                "pretrain_keys": torch.tensor(list(json.dumps(self.pretrain_keys).encode()), dtype=torch.uint8)}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self.pretrain_result = FitResult(state["pretrain_losses"].cpu().tolist(), state["pretrain_lrs"].cpu().tolist(),
+                                         int(state["pretrain_steps"]))
+        self.pretrain_keys = json.loads(bytes(state["pretrain_keys"].cpu().tolist()).decode())
 
     def pretraining(self) -> BCConfig:
         """The pretraining schedule as a :class:`fsbench.training.BCConfig`."""

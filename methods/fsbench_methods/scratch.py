@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+
 from fsbench.method import PretrainContext, Support
 from fsbench.seeding import derive_seed
 from fsbench_methods.common import AdaptationConfig, PolicyMethod, glorot_network
@@ -30,6 +32,14 @@ class Scratch(PolicyMethod):
         self.obs_dim = int(ctx.observation_space.shape[0])
         self.act_dim = int(ctx.action_space.shape[0])
         self.net = glorot_network(self.obs_dim, self.act_dim, derive_seed("scratch", "init", self.seed), self.device)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {**super().state_dict(), "seed": torch.tensor(self.seed, dtype=torch.int64)}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        super().load_state_dict(state)
+        self.seed = int(state["seed"])
+        self.obs_dim, self.act_dim = self.network.obs_dim, self.network.act_dim
 
     def prepare_adaptation(self, support: Support) -> None:
         self.net = glorot_network(self.obs_dim, self.act_dim,

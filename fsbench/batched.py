@@ -1,0 +1,356 @@
+"""Batched adaptation: many tasks' :class:`~fsbench.policy.PolicyNetwork` copies trained at once (public API).
+
+A grid adapts thousands of small networks with the same shapes and schedule. One task at a time, each
+Adam step pays more in Python and small-kernel overhead than in arithmetic; stacked, ``B`` networks
+share every kernel launch. :func:`fit_batch` is :func:`fsbench.training.fit` for ``B`` networks: the
+same schedule, the same per-task minibatch order, results equal to float rounding. :func:`adapt_many`
+and :func:`predict_many` are what a caller (the runner) uses: they take the batched path when a method
+class opts in (:class:`fsbench.method.BatchAdaptable`) and the one-task path otherwise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from fsbench.method import Support
+from fsbench.policy import PolicyNetwork
+from fsbench.seeding import derive_seed
+from fsbench.training import BCConfig, FitResult, optimizer
+
+ADAM_CHUNK = 1 << 16
+"""Elements per optimiser tensor in :func:`fit_batch`. The flat parameter buffer is handed to Adam
+as slices of this size, so its single-tensor step (eight elementwise passes) works on each slice
+while it sits in the core's L2 cache; Adam is elementwise, so slicing changes no bit."""
+
+PREDICT_ROWS = 1 << 20
+"""Rows (tasks x observations) per stacked forward in :func:`predict_stacked` (bounds its memory:
+two hidden activations of 256 floats per row, ~2 GiB at this size)."""
+
+
+@dataclass(frozen=True)
+class _Tensor:
+    """Where one stacked parameter lives: layer index, ``weight`` or ``bias``, and whether it is trained."""
+
+    layer: int
+    kind: str
+    trained: bool
+
+
+class StackedPolicy:
+    """``B`` PolicyNetworks of one shape as stacked tensors: weights ``(B, out, in)``, biases ``(B, out)``.
+
+    The trained tensors are views into one flat buffer ``flat`` (their gradients into ``flat_grad``),
+    so one optimiser step over :meth:`parameters` updates all of them; frozen tensors are stacked copies. ``trained`` names
+    the trained tensors as ``(layer, "weight" | "bias")`` (layers in :meth:`PolicyNetwork.linear_layers`
+    order), the same for every network.
+    """
+
+    def __init__(self, nets: Sequence[PolicyNetwork], trained: set[tuple[int, str]]):
+        first = nets[0]
+        for net in nets:
+            if not isinstance(net, PolicyNetwork):
+                raise TypeError(f"batched adaptation trains fsbench.policy.PolicyNetwork only, got "
+                                f"{type(net).__name__}: adapt it one task at a time with fsbench.training.fit")
+            if (net.obs_dim, net.act_dim, net.hidden) != (first.obs_dim, first.act_dim, first.hidden):
+                raise ValueError("batched adaptation needs networks of one shape; got "
+                                 f"{(first.obs_dim, first.act_dim, first.hidden)} and {(net.obs_dim, net.act_dim, net.hidden)}")
+        self.size = len(nets)
+        layers = [net.linear_layers() for net in nets]
+        p = layers[0][0].weight
+        self.specs = [_Tensor(i, kind, (i, kind) in trained) for i in range(len(layers[0])) for kind in ("weight", "bias")]
+        numel = sum(self.size * getattr(layers[0][s.layer], s.kind).numel() for s in self.specs if s.trained)
+        self.flat = data = torch.zeros(numel, dtype=p.dtype, device=p.device)
+        self.flat_grad = grad = torch.zeros_like(data)
+        self.tensors: dict[tuple[int, str], torch.Tensor] = {}
+        self.grads: dict[tuple[int, str], torch.Tensor] = {}
+        offset = 0
+        with torch.no_grad():
+            for s in self.specs:
+                stacked = torch.stack([getattr(ls[s.layer], s.kind).detach() for ls in layers])
+                if s.trained:
+                    n = stacked.numel()
+                    view = data[offset:offset + n].view(stacked.shape)
+                    view.copy_(stacked)
+                    self.grads[(s.layer, s.kind)] = grad[offset:offset + n].view(stacked.shape)
+                    offset += n
+                    stacked = view
+                self.tensors[(s.layer, s.kind)] = stacked
+        self.depth = len(layers[0])
+        # Per-layer views used every step, made once (the flat buffer never moves).
+        self.weights_t = [self.weight(i).transpose(1, 2) for i in range(self.depth)]  # (B, in, out)
+        self.biases_row = [self.bias(i).unsqueeze(1) for i in range(self.depth)]  # (B, 1, out)
+        self.weight_grads = [self.grads.get((i, "weight")) for i in range(self.depth)]
+        self.bias_grads = [self.grads.get((i, "bias")) for i in range(self.depth)]
+        trained_layers = [s.layer for s in self.specs if s.trained]
+        self.first_trained = min(trained_layers) if trained_layers else self.depth
+
+    def parameters(self, chunk: int = ADAM_CHUNK) -> list[torch.Tensor]:
+        """The flat buffer as leaf tensors of ``chunk`` elements (views: an optimiser stepping them
+        updates the stacked weights), each with its slice of ``flat_grad`` as ``.grad``."""
+        out = []
+        for start in range(0, self.flat.numel(), chunk):
+            leaf = self.flat[start:start + chunk].detach().requires_grad_()
+            leaf.grad = self.flat_grad[start:start + chunk]
+            out.append(leaf)
+        return out
+
+    def weight(self, layer: int) -> torch.Tensor:
+        return self.tensors[(layer, "weight")]
+
+    def bias(self, layer: int) -> torch.Tensor:
+        return self.tensors[(layer, "bias")]
+
+    @torch.no_grad()
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``tanh(head(body(x)))`` for every network: ``x (B, N, obs_dim)`` -> ``(B, N, act_dim)``."""
+        h = x
+        for i in range(self.depth):
+            h = torch.baddbmm(self.bias(i).unsqueeze(1), h, self.weight(i).transpose(1, 2))
+            h = h.relu_() if i + 1 < self.depth else h.tanh_()
+        return h
+
+    @torch.no_grad()
+    def write_back(self, nets: Sequence[PolicyNetwork]) -> None:
+        """Copy the (trained) stacked tensors back into ``nets``, in place."""
+        for b, net in enumerate(nets):
+            for s, layer in ((s, net.linear_layers()[s.layer]) for s in self.specs if s.trained):
+                getattr(layer, s.kind).copy_(self.tensors[(s.layer, s.kind)][b])
+
+
+class _Workspace:
+    """Preallocated activations and gradients for one minibatch size (``B`` tasks x ``m`` samples)."""
+
+    def __init__(self, stack: StackedPolicy, m: int, like: torch.Tensor):
+        b, kw = stack.size, {"dtype": like.dtype, "device": like.device}
+        shapes = [stack.weight(i).shape[1:] for i in range(stack.depth)]  # (out, in) per layer
+        self.acts = [torch.empty(b, m, out, **kw) for out, _ in shapes]  # layer i's output (after ReLU / tanh)
+        self.grads = [torch.empty(b, m, inp, **kw) for _, inp in shapes]  # gradient at layer i's input
+        self.sq = torch.empty(b, **kw)
+
+
+def _trained_names(net: nn.Module, params: Iterable[nn.Parameter] | None) -> set[tuple[int, str]]:
+    """``params`` (or, as in :func:`fsbench.training.fit`, every parameter with ``requires_grad``) as
+    ``(layer, kind)`` names of ``net``'s linear layers."""
+    chosen = list(params) if params is not None else [p for p in net.parameters() if p.requires_grad]
+    ids = {id(p) for p in chosen}
+    names = {(i, kind) for i, layer in enumerate(net.linear_layers())  # type: ignore[operator]
+             for kind in ("weight", "bias") if id(getattr(layer, kind)) in ids}
+    if len(names) != len(ids):
+        raise ValueError("fit_batch: params must be parameters of the network's linear layers")
+    return names
+
+
+def fit_batch(nets: Sequence[PolicyNetwork], obs: Sequence[np.ndarray | torch.Tensor],
+              actions: Sequence[np.ndarray | torch.Tensor], config: BCConfig, seeds: Sequence[int],
+              params: Sequence[Iterable[nn.Parameter] | None] | None = None) -> list[FitResult]:
+    """:func:`fsbench.training.fit` for ``len(nets)`` tasks at once; trains ``nets[i]`` on ``(obs[i],
+    actions[i])`` in place and returns each task's :class:`FitResult`.
+
+    Equal to ``fit(nets[i], obs[i], actions[i], config, seeds[i], params[i])`` for every ``i``: the same
+    Adam and MultiStepLR schedule (:func:`fsbench.training.optimizer`, stepping one flat buffer of all
+    tasks' parameters), per task the same minibatch sequence (the permutation from ``derive_seed("fit",
+    seed)`` each epoch, the last partial batch included), and a hand-written backward that uses
+    autograd's kernels. On the CPU the adapted parameters and losses are bitwise those of ``fit``
+    (``tests/test_batched_adaptation.py``); a BLAS whose batched and single matmuls round differently
+    (e.g. some GPU kernels) agrees to float rounding, which BC's many Adam steps then amplify. Tasks are grouped by
+    sample count (every task of a group has the same step and epoch structure); ``params[i]`` must name
+    the same tensors for every network (Head Fine-Tuning: the head only; backward then stops there).
+    """
+    if not (len(nets) == len(obs) == len(actions) == len(seeds)):
+        raise ValueError(f"fit_batch: {len(nets)} nets, {len(obs)} obs, {len(actions)} actions, {len(seeds)} seeds")
+    if params is not None and len(params) != len(nets):
+        raise ValueError(f"fit_batch: {len(params)} params for {len(nets)} nets")
+    if not nets:
+        return []
+    names = [_trained_names(net, None if params is None else params[i]) for i, net in enumerate(nets)]
+    if any(n != names[0] for n in names):
+        raise ValueError("fit_batch: every network must train the same parameters")
+    device = next(nets[0].parameters()).device
+    xs = [torch.as_tensor(o, dtype=torch.float32, device=device) for o in obs]
+    ys = [torch.as_tensor(a, dtype=torch.float32, device=device) for a in actions]
+    for x, y in zip(xs, ys, strict=True):
+        if x.ndim != 2 or y.ndim != 2 or len(x) != len(y):
+            raise ValueError(f"fit_batch expects obs (N, d) and actions (N, a); got {tuple(x.shape)} and {tuple(y.shape)}")
+    groups: dict[int, list[int]] = {}
+    for i, x in enumerate(xs):
+        groups.setdefault(len(x), []).append(i)
+    results: list[FitResult | None] = [None] * len(nets)
+    for idx in groups.values():
+        group = [nets[i] for i in idx]
+        for i, r in zip(idx, _fit_group(group, [xs[i] for i in idx], [ys[i] for i in idx], config,
+                                        [int(seeds[i]) for i in idx], names[0]), strict=True):
+            results[i] = r
+    return results  # type: ignore[return-value]
+
+
+def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch.Tensor], config: BCConfig,
+               seeds: list[int], trained: set[tuple[int, str]]) -> list[FitResult]:
+    """:func:`fit_batch` for tasks with the same number of samples ``n``."""
+    b, n = len(nets), len(xs[0])
+    stack = StackedPolicy(nets, trained)
+    x_all, y_all = torch.cat(xs), torch.cat(ys)  # (B * n, d): task i owns rows [i * n, (i + 1) * n)
+    device = x_all.device
+    opt, sched = optimizer(stack.parameters(), config)  # fit's Adam and schedule, over the flat buffer
+    gens = [torch.Generator(device="cpu").manual_seed(derive_seed("fit", s)) for s in seeds]
+    offsets = (torch.arange(b, device=device) * n).unsqueeze(1)
+    bs = config.batch_size
+    spaces: dict[int, _Workspace] = {}
+    # Each epoch's permuted data, gathered once; a minibatch is then a strided view, no copy per step.
+    x_perm = torch.empty(b, n, x_all.shape[1], dtype=x_all.dtype, device=device)
+    y_perm = torch.empty(b, n, y_all.shape[1], dtype=y_all.dtype, device=device)
+    batches = [(x_perm[:, s:s + bs], y_perm[:, s:s + bs], min(bs, n - s)) for s in range(0, n, bs)]
+    losses = torch.zeros(config.epochs, b, dtype=torch.float64, device=device)
+    lrs: list[float] = []
+    steps = 0
+    for epoch in range(config.epochs):
+        lrs.append(opt.param_groups[0]["lr"])
+        if n:
+            order = torch.stack([torch.randperm(n, generator=g) for g in gens]).to(device) + offsets
+            torch.index_select(x_all, 0, order.view(-1), out=x_perm.view(b * n, -1))
+            torch.index_select(y_all, 0, order.view(-1), out=y_perm.view(b * n, -1))
+        for x, y, m in batches:
+            ws = spaces.get(m) or spaces.setdefault(m, _Workspace(stack, m, x_all))
+            _step(stack, ws, x, y)
+            losses[epoch].add_(ws.sq.double(), alpha=m)
+            opt.step()
+            steps += 1
+        sched.step()
+    with torch.no_grad():
+        stack.write_back(nets)
+    per_task = (losses / max(n, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / n
+    for net in nets:
+        net.eval()
+    return [FitResult([float(v) for v in per_task[i]], list(lrs), steps) for i in range(b)]
+
+
+@torch.no_grad()
+def _step(stack: StackedPolicy, ws: _Workspace, x: torch.Tensor, y: torch.Tensor) -> None:
+    """Forward and hand-written backward of the MSE for one minibatch; gradients land in ``stack.grads``
+    and ``ws.sq`` gets each task's loss.
+
+    The gradient is autograd's for ``mse_loss(tanh(head(body(x))), y)``: ``2 (pred - y) / numel``,
+    tanh's ``1 - pred^2``, and per layer ``dW = g^T h``, ``db = sum g``, ``dh = g W`` masked where ReLU's
+    output is 0; it stops at the first trained layer.
+    """
+    depth = stack.depth
+    acts = ws.acts
+    h = x
+    for i in range(depth):
+        torch.baddbmm(stack.biases_row[i], h, stack.weights_t[i], out=acts[i])
+        h = acts[i].relu_() if i + 1 < depth else acts[i].tanh_()
+    pred = h
+    diff = pred - y
+    m, a = y.shape[1], y.shape[2]
+    torch.mean((diff * diff).view(len(diff), -1), dim=1, out=ws.sq)  # each task's mse_loss
+    # mse_loss's and tanh's backward kernels, so the bits are autograd's
+    g = torch.ops.aten.tanh_backward(diff.mul_(2.0 / (m * a)), pred)
+    for i in range(depth - 1, stack.first_trained - 1, -1):
+        inp = acts[i - 1] if i > 0 else x
+        if stack.weight_grads[i] is not None:
+            torch.bmm(g.transpose(1, 2), inp, out=stack.weight_grads[i])
+        if stack.bias_grads[i] is not None:
+            torch.sum(g, dim=1, out=stack.bias_grads[i])
+        if i > stack.first_trained:
+            gi = torch.bmm(g, stack.weight(i), out=ws.grads[i])
+            g = torch.ops.aten.threshold_backward.grad_input(gi, inp, 0, grad_input=gi)  # ReLU's backward kernel
+
+
+def predict_stacked(nets: Sequence[PolicyNetwork], obs: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Each ``nets[i].act(obs[i])`` (float32 ``(N_i, act_dim)``), computed as stacked forwards over all
+    networks at once; queries of different lengths are zero-padded to a common length per chunk."""
+    if len(nets) != len(obs):
+        raise ValueError(f"predict_stacked: {len(nets)} nets, {len(obs)} observation arrays")
+    if not nets:
+        return []
+    stack = StackedPolicy(nets, set())
+    p = stack.weight(0)
+    lengths = [len(o) for o in obs]
+    out = [np.empty((n, nets[0].act_dim), np.float32) for n in lengths]
+    chunk = max(256, PREDICT_ROWS // len(nets))
+    for start in range(0, max(lengths), chunk):
+        live = [i for i, n in enumerate(lengths) if n > start]
+        rows = min(chunk, max(lengths[i] for i in live) - start)
+        x = torch.zeros(len(live), rows, nets[0].obs_dim, dtype=p.dtype)
+        for j, i in enumerate(live):
+            part = np.asarray(obs[i][start:start + rows], dtype=np.float32)
+            x[j, :len(part)] = torch.from_numpy(part)
+        sub = stack if len(live) == len(nets) else _select(stack, live)
+        y = sub.forward(x.to(p.device)).cpu().numpy()
+        for j, i in enumerate(live):
+            k = min(rows, lengths[i] - start)
+            out[i][start:start + k] = y[j, :k]
+    return out
+
+
+def _select(stack: StackedPolicy, keep: list[int]) -> StackedPolicy:
+    """A view of ``stack`` restricted to the networks ``keep`` (for the tail of unequal-length queries)."""
+    sub = object.__new__(StackedPolicy)
+    sub.__dict__.update(stack.__dict__)
+    sub.size = len(keep)
+    index = torch.as_tensor(keep, device=stack.weight(0).device)
+    sub.tensors = {k: v.index_select(0, index) for k, v in stack.tensors.items()}
+    return sub
+
+
+# ------------------------------------------------------------------------------------------ dispatch
+
+
+def batch_adaptable(method: Any) -> bool:
+    """Whether ``method`` (an instance or a class) implements :class:`fsbench.method.BatchAdaptable`."""
+    cls = method if isinstance(method, type) else type(method)
+    return callable(getattr(cls, "adapt_batch", None)) and callable(getattr(cls, "predict_batch", None))
+
+
+def _one_class(methods: Sequence[Any]) -> type:
+    classes = {type(m) for m in methods}
+    if len(classes) != 1:
+        raise TypeError(f"a batch must hold copies of one method, got {sorted(c.__name__ for c in classes)}")
+    return classes.pop()
+
+
+def adapt_many(methods: Sequence[Any], supports: Sequence[Support]) -> None:
+    """Adapt ``methods[i]`` (fresh deep copies of one pretrained method) on ``supports[i]``, in place.
+
+    Calls ``cls.adapt_batch(methods, supports)`` when the class opts in, else ``adapt`` one by one.
+    An exception fails the whole batch: the caller attributes it to cells by redoing them one at a
+    time on fresh copies (``adapt`` is the reference path).
+    """
+    if len(methods) != len(supports):
+        raise ValueError(f"adapt_many: {len(methods)} methods for {len(supports)} supports")
+    if not methods:
+        return
+    cls = _one_class(methods)
+    if batch_adaptable(cls):
+        cls.adapt_batch(list(methods), list(supports))
+    else:
+        for method, support in zip(methods, supports, strict=True):
+            method.adapt(support)
+
+
+def predict_many(methods: Sequence[Any], obs: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """``methods[i].predict(obs[i])`` for every ``i``, through ``cls.predict_batch`` when the class opts in."""
+    if len(methods) != len(obs):
+        raise ValueError(f"predict_many: {len(methods)} methods for {len(obs)} observation arrays")
+    if not methods:
+        return []
+    cls = _one_class(methods)
+    if batch_adaptable(cls):
+        return list(cls.predict_batch(list(methods), list(obs)))
+    return [method.predict(o) for method, o in zip(methods, obs, strict=True)]
+
+
+def adapt_batch_bytes(obs_dim: int, act_dim: int, samples: int, tasks: int, batch_size: int = 256,
+                      hidden: Sequence[int] = (256, 256)) -> int:
+    """Rough peak memory of :func:`fit_batch` for ``tasks`` supports of ``samples`` samples each (float32):
+    the data twice (as given and permuted), four copies of the parameters (values, gradients, Adam's two
+    moments) and the workspace of two minibatch sizes. For sizing batches within a memory budget."""
+    dims = [obs_dim, *hidden, act_dim]
+    params = sum(dims[i] * dims[i + 1] + dims[i + 1] for i in range(len(dims) - 1))
+    per_task = 2 * samples * (obs_dim + act_dim) + 4 * params + 2 * batch_size * 3 * sum(dims[1:])
+    return 4 * tasks * per_task

@@ -1,0 +1,120 @@
+"""fsbench methods that attack the harness the ways a plugin can (for tests/test_faults_exec.py).
+
+Each predicts zeros unless it is the one misbehaving; none imports fsbench.
+
+- ``h-exit``: ``adapt`` ends its process with ``os._exit(3)`` (no exception, no cleanup).
+- ``h-segv``: ``adapt`` dereferences a null pointer through ``ctypes`` (a real SIGSEGV).
+- ``h-sleep`` / ``h-sleep-pretrain``: sleep ``Config.seconds`` in ``adapt`` / in ``pretrain``.
+- ``h-snoop``: opens the file ``$FSBENCH_SNOOP_PATH`` (a test points it at the query trajectories of
+  the variant being evaluated, or at the results store) in ``pretrain``, ``adapt`` or ``predict``
+  (``Config.where``); with ``swallow=True`` it catches the error and carries on, as a sly method
+  would. It records what it could read in ``$FSBENCH_SNOOP_LOG`` (one line per attempt).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+class _Zeros:
+    """Predicts zeros."""
+
+    @dataclass(frozen=True)
+    class Config:
+        pass
+
+    uses_folds = False
+
+    def __init__(self, config: Any) -> None:
+        self.config = config
+        self.act_dim = 0
+
+    def pretrain(self, ctx: Any) -> None:
+        self.act_dim = int(ctx.action_space.shape[0])
+
+    def adapt(self, support: Any) -> None:
+        pass
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((len(obs), self.act_dim), np.float32)
+
+
+class Exit(_Zeros):
+    """Kills its own process in ``adapt``."""
+
+    def adapt(self, support: Any) -> None:
+        os._exit(3)
+
+
+class Segfault(_Zeros):
+    """Segfaults in ``adapt``."""
+
+    def adapt(self, support: Any) -> None:
+        ctypes.string_at(0)
+
+
+class Sleep(_Zeros):
+    """Hangs (sleeps ``Config.seconds``) in ``adapt``."""
+
+    @dataclass(frozen=True)
+    class Config:
+        seconds: float = 3600.0
+        """How long to sleep."""
+
+    def adapt(self, support: Any) -> None:
+        time.sleep(self.config.seconds)
+
+
+class SleepPretrain(Sleep):
+    """Hangs in ``pretrain``."""
+
+    def pretrain(self, ctx: Any) -> None:
+        super().pretrain(ctx)
+        time.sleep(self.config.seconds)
+
+    def adapt(self, support: Any) -> None:
+        pass
+
+
+class Snoop(_Zeros):
+    """Tries to read ``$FSBENCH_SNOOP_PATH`` in ``Config.where``."""
+
+    @dataclass(frozen=True)
+    class Config:
+        where: str = "adapt"
+        """``pretrain``, ``adapt`` or ``predict``."""
+        swallow: bool = False
+        """Catch the refusal and carry on."""
+
+    def _snoop(self, where: str) -> None:
+        path = os.environ.get("FSBENCH_SNOOP_PATH")
+        if where != self.config.where or not path:
+            return
+        try:
+            with open(path, "rb") as fh:
+                got = f"read {len(fh.read())} bytes"
+        except OSError as exc:
+            if not self.config.swallow:
+                raise
+            got = f"refused: {exc}"
+        log = os.environ.get("FSBENCH_SNOOP_LOG")
+        if log:
+            with open(log, "a") as fh:
+                fh.write(f"{where} {path}: {got}\n")
+
+    def pretrain(self, ctx: Any) -> None:
+        super().pretrain(ctx)
+        self._snoop("pretrain")
+
+    def adapt(self, support: Any) -> None:
+        self._snoop("adapt")
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        self._snoop("predict")
+        return super().predict(obs)

@@ -1,0 +1,174 @@
+"""Batched adaptation (fsbench.batched, BatchAdaptable) equals the one-task path for every reference method.
+
+The reference methods are pretrained (with small budgets) on synthetic Hopper-shaped data whose
+actions come from a teacher PolicyNetwork, then each task is adapted twice: ``adapt`` on its own
+deep copy and ``adapt_batch`` over copies for a batch mixing K = 0, 1 and 10 supports. On the CPU
+the batched path is bitwise the one-task path (parameters, per-epoch losses, lrs, step counts).
+"""
+
+from __future__ import annotations
+
+import copy
+import tempfile
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch
+
+from fsbench.batched import adapt_batch_bytes, adapt_many, batch_adaptable, fit_batch, predict_many
+from fsbench.method import BatchAdaptable, PretrainContext, Support, TrainingTask, method_config
+from fsbench.policy import PolicyNetwork
+from fsbench.training import BCConfig, fit
+from fsbench.trajectories import Trajectories
+
+OBS, ACT, STEPS = 11, 3, 1000
+"""Hopper's sizes; 1000-step trajectories, so K = 1 has a partial last minibatch (1000 = 3 x 256 + 232)."""
+OBS_SPACE = gym.spaces.Box(-np.inf, np.inf, (OBS,), np.float64)
+ACT_SPACE = gym.spaces.Box(-1.0, 1.0, (ACT,), np.float32)
+TEACHER_SEED = 7
+SMALL = {  # pretraining budgets small enough for a test; adaptation keeps the paper's schedule shape
+    MAML: {"meta_iterations": 2, "meta_batch_size": 4, "meta_shots": 1, "support_samples": 16, "query_samples": 16},
+    MultiTask: {"pretrain_epochs": 1},
+}
+METHODS = [FineTuning, HeadFineTuning, Scratch, MAML, MultiTask]
+
+
+def teacher() -> PolicyNetwork:
+    torch.manual_seed(TEACHER_SEED)
+    return PolicyNetwork(OBS, ACT)
+
+
+def trajectories(k: int, seed: int, steps: int = STEPS) -> Trajectories:
+    """``k`` trajectories of random observations labelled by the teacher (smooth, policy-like targets)."""
+    g = np.random.default_rng(seed)
+    obs = g.standard_normal((k, steps, OBS)).astype(np.float32)
+    actions = teacher().act(obs.reshape(-1, OBS)).reshape(k, steps, ACT)
+    z = np.zeros((k, steps))
+    return Trajectories(obs, actions, z.astype(np.float32), z.astype(bool), z.astype(bool),
+                        np.full((k, steps), -1, np.int64))
+
+
+def support(k: int, seed: int) -> Support:
+    return Support(trajectories(k, 1000 + seed), OBS_SPACE, ACT_SPACE, seed)
+
+
+def pretrained(cls: type, epochs: int = 3) -> object:
+    base = PolicyNetwork(OBS, ACT)
+    with torch.no_grad():  # the "base policy": the teacher, perturbed (so Fine-Tuning has something to fit)
+        for p, q in zip(base.parameters(), teacher().parameters(), strict=True):
+            p.copy_(q + 0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
+    tasks = [TrainingTask(f"Hopper/train-{i}", "mass", trajectories(3, 50 + i, 200)) for i in range(2)]
+    ctx = PretrainContext(suite="test", env="Hopper", base_env_id="fsbench/Hopper-base-v0", fold="joint", seed=0,
+                          device="cpu", cache_dir=Path(tempfile.gettempdir()), observation_space=OBS_SPACE,
+                          action_space=ACT_SPACE, _base_policy=lambda: copy.deepcopy(base),
+                          _training_tasks=lambda: tasks)
+    method = cls(method_config(cls, {"adapt_epochs": epochs, **SMALL.get(cls, {})}))
+    method.pretrain(ctx)
+    return method
+
+
+def assert_same_adaptation(one, batched) -> None:
+    for (name, p), q in zip(one.network.named_parameters(), batched.network.parameters(), strict=True):
+        assert torch.equal(p, q), f"{name}: max diff {float((p - q).abs().max())}"
+    assert batched.fit_result.losses == one.fit_result.losses
+    assert batched.fit_result.lrs == one.fit_result.lrs
+    assert batched.fit_result.steps == one.fit_result.steps
+
+
+@pytest.mark.parametrize("cls", METHODS, ids=lambda c: c.__name__)
+def test_batched_equals_one_task(cls):
+    method = pretrained(cls)
+    assert batch_adaptable(method) and isinstance(method, BatchAdaptable)
+    supports = [support(1, 0), support(10, 1), support(0, 2), support(1, 3), support(10, 4)]
+    one = [copy.deepcopy(method) for _ in supports]
+    for m, s in zip(one, supports, strict=True):
+        m.adapt(s)
+    batched = [copy.deepcopy(method) for _ in supports]
+    adapt_many(batched, supports)
+    for a, b in zip(one, batched, strict=True):
+        assert_same_adaptation(a, b)
+    # the schedule really ran: 4 minibatches per epoch at K = 1 (the last one partial), 40 at K = 10, none at 0
+    assert [m.fit_result.steps for m in batched] == [12, 120, 0, 12, 120]
+    assert batched[0].fit_result.lrs == [1e-3, 5e-4, 2.5e-4]
+    query = [trajectories(2, 9000 + i).flat()[0] for i in range(len(supports))]
+    query[2] = query[2][:1234]  # queries of different lengths in one batch
+    for a, p in zip(one, predict_many(batched, query), strict=True):
+        assert p.dtype == np.float32
+    got = predict_many(batched, query)
+    for a, q, p in zip(one, query, got, strict=True):
+        np.testing.assert_allclose(p, a.predict(q), rtol=1e-6, atol=1e-7)
+    if cls is HeadFineTuning:  # the body stays the pretrained one, bit for bit
+        for m in batched:
+            for p, q in zip(m.network.body.parameters(), method.network.body.parameters(), strict=True):
+                assert torch.equal(p, q)
+    if cls is not Scratch:  # adaptation moved the pretrained parameters (Scratch starts elsewhere anyway)
+        assert not torch.equal(batched[1].network.head.weight, method.network.head.weight)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("fused", [False, True])
+def test_fit_batch_equals_fit_over_seeds(seed, fused):
+    """The engine alone, with both Adam kernels: the same bits as ``fit`` per task, a partial last
+    minibatch (700 = 2 x 256 + 188) and unequal sizes in one call."""
+    config = BCConfig(epochs=4, batch_size=256, fused_adam=fused, lr=3e-3, milestones=(0.5, 0.75))
+    g = np.random.default_rng(seed)
+    sizes = [700, 1000, 700]
+    nets = [PolicyNetwork(OBS, ACT) for _ in sizes]
+    data = [(g.standard_normal((n, OBS)).astype(np.float32), g.uniform(-1, 1, (n, ACT)).astype(np.float32))
+            for n in sizes]
+    ref = [copy.deepcopy(n) for n in nets]
+    ref_results = [fit(r, o, a, config, seed=seed * 10 + i) for i, (r, (o, a)) in enumerate(zip(ref, data, strict=True))]
+    results = fit_batch(nets, [o for o, _ in data], [a for _, a in data], config, [seed * 10 + i for i in range(3)])
+    assert results == ref_results
+    for r, n in zip(ref, nets, strict=True):
+        for p, q in zip(r.parameters(), n.parameters(), strict=True):
+            assert torch.equal(p, q)
+
+
+def test_zero_shot_and_empty_batches():
+    method = pretrained(FineTuning)
+    adapt_many([], [])
+    assert predict_many([], []) == []
+    copies = [copy.deepcopy(method) for _ in range(3)]  # 0-shot cells: no adapt, the pretrained network
+    obs = [trajectories(1, i, 300).flat()[0] for i in range(3)]
+    for p, o in zip(predict_many(copies, obs), obs, strict=True):
+        np.testing.assert_allclose(p, method.predict(o), rtol=1e-6, atol=1e-7)
+    before = [p.clone() for p in method.network.parameters()]
+    adapt_many([copy.deepcopy(method)], [support(0, 0)])  # an empty support trains nothing
+    assert all(torch.equal(a, b) for a, b in zip(before, method.network.parameters(), strict=True))
+
+
+class OneAtATime:
+    """A method without the extension: adapt_many and predict_many fall back to adapt / predict."""
+
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+
+    def adapt(self, s: Support) -> None:
+        self.seen.append(s.shots)
+
+    def predict(self, obs: np.ndarray) -> np.ndarray:
+        return np.zeros((len(obs), ACT), np.float32) + len(self.seen)
+
+
+def test_dispatch_fallback_and_errors():
+    plain = [OneAtATime(), OneAtATime()]
+    assert not batch_adaptable(OneAtATime)
+    adapt_many(plain, [support(1, 0), support(0, 1)])
+    assert [m.seen for m in plain] == [[1], [0]]
+    assert [p.shape for p in predict_many(plain, [np.zeros((5, OBS)), np.zeros((2, OBS))])] == [(5, ACT), (2, ACT)]
+    ft = pretrained(FineTuning)
+    with pytest.raises(TypeError, match="copies of one method"):
+        adapt_many([copy.deepcopy(ft), OneAtATime()], [support(1, 0), support(1, 1)])
+    with pytest.raises(ValueError, match="2 methods for 1 supports"):
+        adapt_many([copy.deepcopy(ft), copy.deepcopy(ft)], [support(1, 0)])
+    other = FineTuning(method_config(FineTuning, {"adapt_epochs": 2}))
+    other.net = copy.deepcopy(ft.net)
+    with pytest.raises(ValueError, match="different adaptation configs"):
+        FineTuning.adapt_batch([copy.deepcopy(ft), other], [support(1, 0), support(1, 1)])
+    with pytest.raises(ValueError, match=r"expects obs of shape \(N, 11\)"):
+        FineTuning.predict_batch([ft], [np.zeros((4, 5), np.float32)])
+    assert adapt_batch_bytes(OBS, ACT, 50_000, 32) > 32 * 2 * 50_000 * (OBS + ACT) * 4
