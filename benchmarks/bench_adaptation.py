@@ -13,9 +13,17 @@ FLOPs counted (multiply-adds x 2; biases, activations, loss and Adam ignored):
 
     python benchmarks/bench_adaptation.py                   # 1 thread and torch's default thread count
     python benchmarks/bench_adaptation.py --threads 1 --shots 1,10 --epochs 5 --device cuda
+    python benchmarks/bench_adaptation.py --batched 1,8,32 --shots 1,10,50 --epochs 2   # batched mode
 
 Timings are wall-clock best-of ``--repeats``; on a loaded machine they are noisy and, with several
 threads, can collapse (threads wait for preempted peers), which the 1-thread row makes visible.
+
+``--batched B1,B2,...`` adds the batched path (:func:`fsbench.batched.adapt_many` on B deep copies
+of Fine-Tuning, B supports of K shots each; bitwise the one-task result), for the paper's Adam and
+for ``BCConfig(fused_adam=True)`` (torch's fused Adam kernel, via :func:`fsbench.batched.fit_batch`),
+next to the one-task path, all at 1 thread. Those rows report CPU time (``time.process_time``) as
+well as wall time, against a peak also measured in CPU time right before each row: on a machine
+whose cores are shared, wall time counts other processes' time slices, CPU time does not.
 """
 
 from __future__ import annotations
@@ -86,6 +94,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="timed adaptations per setting (best is kept)")
     parser.add_argument("--matmul", type=int, default=2048, help="n of the peak matmul")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batched", default="", help="comma-separated batch sizes B: add the batched mode")
     args = parser.parse_args()
 
     env = gym.make(f"fsbench/{args.env}-base-v0")
@@ -132,6 +141,69 @@ def main() -> None:
                 gflops = samples * flops[name] / 1e9
                 print(f"  K={k:>2} {name:<8} {seconds:7.2f} s  {samples:10,.0f} samples/s  {gflops:6.1f} GFLOP/s"
                       f"  {100 * gflops / peak:5.1f} % of peak", flush=True)
+    if args.batched:
+        torch.set_num_threads(1)
+        batched_mode(methods["finetune"], env, shots, [int(b) for b in args.batched.split(",")], args.epochs,
+                     flops["finetune"], max(args.repeats, 1), args.device)
+
+
+def cpu_peak(device: str) -> float:
+    """Best float32 GFLOP/s of square matmuls (n = 512, 1024, 2048), in CPU time on a CPU (wall on a GPU)."""
+    clock = time.perf_counter if device.startswith("cuda") else time.process_time
+    best = 0.0
+    for n, reps in ((512, 20), (1024, 5), (2048, 2)):
+        a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+        out = torch.empty(n, n, device=device)
+        torch.mm(a, b, out=out)
+        for _ in range(reps):
+            _sync(device)
+            start = clock()
+            torch.mm(a, b, out=out)
+            _sync(device)
+            best = max(best, 2 * n**3 / max(clock() - start, 1e-9) / 1e9)
+    return best
+
+
+def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int, flops: int,
+                 repeats: int, device: str) -> None:
+    """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side."""
+    from fsbench.batched import adapt_many, fit_batch
+    from fsbench.training import BCConfig
+
+    obs_dim, act_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])  # type: ignore[index]
+    fused = BCConfig(epochs=epochs, fused_adam=True)
+    gpu = device.startswith("cuda")
+    clock = time.perf_counter if gpu else time.process_time
+    print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, batch 256, 1 thread; "
+          f"{'wall' if gpu else 'CPU'} time, best of {repeats}; peak re-measured before each row")
+    print(f"{'K':>3} {'path':<22} {'B':>3} {'wall s':>8} {'samples/s':>11} {'GFLOP/s':>8} {'% peak':>7} {'speed-up':>8}")
+    for k in shots:
+        supports = [Support(fake_trajectories(k, obs_dim, act_dim, seed=1000 * k + i), env.observation_space,  # type: ignore[arg-type]
+                            env.action_space, seed=i) for i in range(max(sizes))]  # type: ignore[arg-type]
+        baseline = None
+        rows: list[tuple[str, int, Callable[[], object]]] = [
+            ("one task (adapt)", 1, lambda s=supports[0]: copy.deepcopy(method).adapt(s))]
+        for b in sizes:
+            rows.append(("batched (adapt_many)", b,
+                         lambda b=b: adapt_many([copy.deepcopy(method) for _ in range(b)], supports[:b])))
+            rows.append(("batched, fused Adam", b, lambda b=b: fit_batch(
+                [copy.deepcopy(method.network) for _ in range(b)], [s.obs for s in supports[:b]],
+                [s.actions for s in supports[:b]], fused, list(range(b)))))
+        for name, b, fn in rows:
+            peak = cpu_peak(device)
+            fn()  # warm-up (first-call costs, allocations)
+            _sync(device)
+            best_cpu, best_wall = float("inf"), float("inf")
+            for _ in range(repeats):
+                c0, w0 = clock(), time.perf_counter()
+                fn()
+                _sync(device)
+                best_cpu, best_wall = min(best_cpu, clock() - c0), min(best_wall, time.perf_counter() - w0)
+            samples = b * epochs * k * STEPS / best_cpu
+            gflops = samples * flops / 1e9
+            baseline = baseline or samples
+            print(f"{k:>3} {name:<22} {b:>3} {best_wall:8.2f} {samples:11,.0f} {gflops:8.1f} {100 * gflops / peak:6.1f}%"
+                  f" {samples / baseline:7.2f}x   (peak {peak:.0f})", flush=True)
 
 
 if __name__ == "__main__":
