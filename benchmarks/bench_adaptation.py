@@ -185,10 +185,10 @@ def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list
             ("one task (adapt)", 1, lambda s=supports[0]: copy.deepcopy(method).adapt(s))]
         for b in sizes:
             rows.append(("batched (adapt_many)", b,
-                         lambda b=b: adapt_many([copy.deepcopy(method) for _ in range(b)], supports[:b])))
-            rows.append(("batched, fused Adam", b, lambda b=b: fit_batch(
-                [copy.deepcopy(method.network) for _ in range(b)], [s.obs for s in supports[:b]],
-                [s.actions for s in supports[:b]], fused, list(range(b)))))
+                         lambda b=b, ss=supports: adapt_many([copy.deepcopy(method) for _ in range(b)], ss[:b])))
+            rows.append(("batched, fused Adam", b, lambda b=b, ss=supports: fit_batch(
+                [copy.deepcopy(method.network) for _ in range(b)], [s.obs for s in ss[:b]],
+                [s.actions for s in ss[:b]], fused, list(range(b)))))
         for name, b, fn in rows:
             peak = cpu_peak(device)
             fn()  # warm-up (first-call costs, allocations)

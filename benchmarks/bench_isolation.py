@@ -11,6 +11,9 @@ goes first on ``PYTHONPATH`` so its ``fsbench`` is imported instead of this one.
 of every repeat and the best and median per worker count. Build the store once with ``fsbench data
 build --suite tiny --root TINY_ROOT``. Compare trees on the same machine, interleaved, and with the
 same load: on a shared machine the figures are noisy, hence the repeats.
+
+``--pool-only`` times the supervisor alone: starting ``--workers`` spawned workers that import the
+runner and torch (what every ``fsbench run`` pays once), and the round trip of a trivial task.
 """
 
 from __future__ import annotations
@@ -43,16 +46,49 @@ def one_run(root: str, src: str | None, workers: int, methods: str, shots: str, 
         return wall
 
 
+def _noop(i: int) -> int:
+    return i
+
+
+def _import_runner() -> int:
+    import torch  # noqa: F401 - what a runner task's first call imports
+
+    import fsbench.runner  # noqa: F401
+
+    return 0
+
+
+def pool_only(workers: int, tasks: int) -> None:
+    from fsbench.backends import LocalPool
+
+    with LocalPool(workers) as pool:
+        t0 = time.perf_counter()
+        pool.map(_import_runner, [()] * workers)
+        start = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pool.map(_noop, [(i,) for i in range(tasks)])
+        per_task = (time.perf_counter() - t0) / tasks
+    print(f"LocalPool({workers}): start-up with torch + fsbench.runner imported {start:.2f} s; "
+          f"{per_task * 1e3:.2f} ms per trivial task ({tasks} tasks)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--root", required=True, help="store root of a built tiny suite")
+    parser.add_argument("--root", default=None, help="store root of a built tiny suite")
     parser.add_argument("--src", default=None, help="directory holding the fsbench package to time (default: this one)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--methods", default="finetune,scratch")
     parser.add_argument("--shots", default="0,1,10")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--pool-only", action="store_true", help="time the worker pool alone (no --root needed)")
     a = parser.parse_args()
+    if a.pool_only:
+        for w in a.workers:
+            pool_only(w, 200)
+        return
+    if not a.root:
+        parser.error("--root is required (a built tiny store)")
     label = a.src or "this checkout"
     for w in a.workers:
         walls = [one_run(a.root, a.src, w, a.methods, a.shots, a.seeds) for _ in range(a.repeats)]

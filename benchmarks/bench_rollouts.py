@@ -14,6 +14,12 @@ env checker, the full ``gym.make`` stack) and times the policy call for batches 
 is where the batched loop's win comes from.
 
     python benchmarks/bench_rollouts.py --steps 100 --sizes 1,10,100
+    python benchmarks/bench_rollouts.py --lean-steps 300 --lean-n 20     # lean vs Gymnasium step, 3 envs
+
+The "lean vs env.step" section times :func:`fsbench.rollouts.rollout` with its lean stepping path
+(the default) against ``lean=False`` (every step through ``env.step``) on Hopper, HalfCheetah and
+Walker2d in the same run, in CPU time (``time.process_time``: on shared cores wall time counts
+other processes' slices), best of ``--repeats``, and checks the two give identical trajectories.
 
 Wall-clock best of ``--repeats``; noisy on a loaded machine.
 """
@@ -102,6 +108,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--steps", type=int, default=100, help="steps per trajectory")
     ap.add_argument("--sizes", default="1,10,100", help="numbers of trajectories n, comma separated")
     ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--lean-steps", type=int, default=300, help="steps per block in the lean-vs-env.step section")
+    ap.add_argument("--lean-n", type=int, default=20, help="blocks (lock-step envs) in the lean-vs-env.step section")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
 
@@ -154,7 +162,42 @@ def main(argv: list[str] | None = None) -> None:
             net.act(obs)
         dt = (time.perf_counter() - t0) / reps
         print(f"  batch {b:>4}: {dt * 1e6:8.1f} us per call, {dt / b * 1e6:7.2f} us per observation")
+    lean_vs_gymnasium(args.lean_n, args.lean_steps, args.repeats)
     tmp.cleanup()
+
+
+def lean_vs_gymnasium(n: int, steps: int, repeats: int) -> None:
+    """env-steps/s (CPU time) of rollout's lean stepping path and of env.step, per env, same run."""
+    import gymnasium as gym
+    import torch
+
+    from fsbench.policy import PolicyNetwork
+    from fsbench.rollouts import rollout
+
+    print(f"\nrollout, lean stepping vs env.step ({n} envs x {steps} steps, untrained policy, CPU time, "
+          f"best of {max(repeats, 1)}):")
+    print(f"  {'env':<12} {'env.step':>12} {'lean':>12} {'speed-up':>9} {'identical':>10}")
+    for env in ("Hopper", "HalfCheetah", "Walker2d"):
+        probe = gym.make(f"fsbench/{env}-base-v0")
+        torch.manual_seed(0)
+        net = PolicyNetwork(probe.observation_space.shape[0], probe.action_space.shape[0])  # type: ignore[index]
+        probe.close()
+
+        def make(env: str = env) -> gym.Env:
+            return gym.make(f"fsbench/{env}-base-v0")
+
+        best: dict[bool, float] = {}
+        out: dict[bool, object] = {}
+        for _ in range(max(repeats, 1)):
+            for lean in (False, True):  # interleaved, so a load spike hits both
+                t0 = time.process_time()
+                out[lean] = rollout(make, net.act, n, steps, "bench-lean", lean=lean)[0]
+                best[lean] = min(best.get(lean, float("inf")), time.process_time() - t0)
+        same = all(np.array_equal(getattr(out[True], f), getattr(out[False], f))
+                   for f in ("obs", "actions", "rewards", "terminated", "truncated", "reset_seeds"))
+        total = n * steps
+        print(f"  {env:<12} {total / best[False]:>8.0f} st/s {total / best[True]:>8.0f} st/s "
+              f"{best[False] / best[True]:>8.2f}x {same!s:>10}")
 
 
 if __name__ == "__main__":

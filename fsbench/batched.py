@@ -21,7 +21,7 @@ from torch import nn
 from fsbench.method import Support
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
-from fsbench.training import BCConfig, FitResult, optimizer
+from fsbench.training import BCConfig, FitResult, optimizer, step_schedule
 
 ADAM_CHUNK = 1 << 16
 """Elements per optimiser tensor in :func:`fit_batch`. The flat parameter buffer is handed to Adam
@@ -46,9 +46,9 @@ class StackedPolicy:
     """``B`` PolicyNetworks of one shape as stacked tensors: weights ``(B, out, in)``, biases ``(B, out)``.
 
     The trained tensors are views into one flat buffer ``flat`` (their gradients into ``flat_grad``),
-    so one optimiser step over :meth:`parameters` updates all of them; frozen tensors are stacked copies. ``trained`` names
-    the trained tensors as ``(layer, "weight" | "bias")`` (layers in :meth:`PolicyNetwork.linear_layers`
-    order), the same for every network.
+    so one optimiser step over :meth:`parameters` updates all of them; frozen tensors are stacked
+    copies. ``trained`` names the trained tensors as ``(layer, "weight" | "bias")`` (layers in
+    :meth:`PolicyNetwork.linear_layers` order), the same for every network.
     """
 
     def __init__(self, nets: Sequence[PolicyNetwork], trained: set[tuple[int, str]]):
@@ -220,7 +220,7 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
             losses[epoch].add_(ws.sq.double(), alpha=m)
             opt.step()
             steps += 1
-        sched.step()
+        step_schedule(sched)
     with torch.no_grad():
         stack.write_back(nets)
     per_task = (losses / max(n, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / n
@@ -263,7 +263,7 @@ def _step(stack: StackedPolicy, ws: _Workspace, x: torch.Tensor, y: torch.Tensor
 
 def predict_stacked(nets: Sequence[PolicyNetwork], obs: Sequence[np.ndarray]) -> list[np.ndarray]:
     """Each ``nets[i].act(obs[i])`` (float32 ``(N_i, act_dim)``), computed as stacked forwards over all
-    networks at once; queries of different lengths are zero-padded to a common length per chunk."""
+    networks at once; shorter queries are zero-padded to the longest (the padding's outputs are dropped)."""
     if len(nets) != len(obs):
         raise ValueError(f"predict_stacked: {len(nets)} nets, {len(obs)} observation arrays")
     if not nets:
@@ -274,28 +274,16 @@ def predict_stacked(nets: Sequence[PolicyNetwork], obs: Sequence[np.ndarray]) ->
     out = [np.empty((n, nets[0].act_dim), np.float32) for n in lengths]
     chunk = max(256, PREDICT_ROWS // len(nets))
     for start in range(0, max(lengths), chunk):
-        live = [i for i, n in enumerate(lengths) if n > start]
-        rows = min(chunk, max(lengths[i] for i in live) - start)
-        x = torch.zeros(len(live), rows, nets[0].obs_dim, dtype=p.dtype)
-        for j, i in enumerate(live):
-            part = np.asarray(obs[i][start:start + rows], dtype=np.float32)
-            x[j, :len(part)] = torch.from_numpy(part)
-        sub = stack if len(live) == len(nets) else _select(stack, live)
-        y = sub.forward(x.to(p.device)).cpu().numpy()
-        for j, i in enumerate(live):
-            k = min(rows, lengths[i] - start)
-            out[i][start:start + k] = y[j, :k]
+        rows = min(chunk, max(lengths) - start)
+        x = torch.zeros(len(nets), rows, nets[0].obs_dim, dtype=p.dtype)
+        for i, o in enumerate(obs):
+            part = np.asarray(o[start:start + rows], dtype=np.float32)
+            x[i, :len(part)] = torch.from_numpy(part)
+        y = stack.forward(x.to(p.device)).cpu().numpy()
+        for i, n in enumerate(lengths):
+            k = max(0, min(rows, n - start))
+            out[i][start:start + k] = y[i, :k]
     return out
-
-
-def _select(stack: StackedPolicy, keep: list[int]) -> StackedPolicy:
-    """A view of ``stack`` restricted to the networks ``keep`` (for the tail of unequal-length queries)."""
-    sub = object.__new__(StackedPolicy)
-    sub.__dict__.update(stack.__dict__)
-    sub.size = len(keep)
-    index = torch.as_tensor(keep, device=stack.weight(0).device)
-    sub.tensors = {k: v.index_select(0, index) for k, v in stack.tensors.items()}
-    return sub
 
 
 # ------------------------------------------------------------------------------------------ dispatch

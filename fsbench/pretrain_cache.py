@@ -136,7 +136,7 @@ def _payload(path: Path, meta: dict[str, Any]) -> tuple[Path, bytes]:
     payload = payload_path(path, meta["kind"])
     data = _read_regular(payload, meta["size"])
     if hashlib.sha256(data).hexdigest() != meta["sha256"]:
-        raise CacheEntryError("cache entry does not match its sha256 (damaged or modified)", payload)
+        raise CacheEntryError("cache entry does not match the sha256 in its checksum file (damaged or modified)", payload)
     return payload, data
 
 

@@ -22,13 +22,16 @@ batch 1024 on mini Hopper data: 97k samples/s over the first 1000 Adam steps, 14
 ~1.2e-38 to 0, which no loss here can see.
 
 A cell whose method raises, or returns wrong shapes, non-finite actions or actions outside the env's
-action space (``[-1, 1]``), is recorded as an error and the run goes on. Tasks run in worker processes, never in the driver (also with one worker; see
+action space (``[-1, 1]``), is recorded as an error and the run goes on. Every finished cell is
+written to the results store in its own transaction; rerunning the same command skips finished
+cells (``force`` redoes them).
+
+Tasks run in worker processes, never in the driver (also with one worker; see
 :mod:`fsbench.backends`): a worker that dies (``os._exit``, a segfault) or runs past
 :attr:`RunConfig.timeout` fails only its task's cells, with the cause, and is replaced. While a
 method's code runs, :mod:`fsbench.sandbox` refuses its opens of the data it must not see
 (:func:`integrity_policy`); the cell records an integrity error. A stopped run
-(:class:`RunInterrupted`) keeps every finished cell. Every finished cell is written to the results store in its own transaction;
-rerunning the same command skips finished cells (``force`` redoes them).
+(:class:`RunInterrupted`) keeps every finished cell.
 """
 
 from __future__ import annotations
@@ -452,10 +455,14 @@ def in_worker(fn: Any, policy: Policy | None, *args: Any) -> Any:
 
 
 def integrity_policy(store: Store, results: Path, cache_root: Path, cache_dir: Path) -> Policy:
-    """What a method may not open while its code runs: the data home, the suite's store roots (every
-    variant's files, its query trajectories included), the pretraining cache (other jobs' pretrained
-    states) and the results store; its own ``cache_dir`` excepted. What it is given, the harness reads."""
-    return policy_for(deny=[data_home(), *store.read_roots, cache_root], deny_files=[results], allow=[cache_dir])
+    """What a method may not open while its code runs: the data home's suites and pretraining caches, this
+    suite's store roots (every variant's files, its query trajectories included), the pretraining cache
+    (other jobs' pretrained states) and the results store; its own ``cache_dir`` excepted. What it is
+    given, the harness reads for it. (The rest of the data home, e.g. the generated variant XMLs that
+    ``gym.make`` of an fsbench env reads, stays open.)"""
+    home = data_home()
+    return policy_for(deny=[home / "suites", home / "pretrained", *store.read_roots, cache_root], deny_files=[results],
+                      allow=[cache_dir])
 
 
 def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:

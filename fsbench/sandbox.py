@@ -3,7 +3,7 @@ opens of what a method must not see (query trajectories, other variants' files, 
 
 **How it works.** :func:`enforcing` installs one audit hook per process (``sys.addaudithook``; a hook
 cannot be removed, so it stays and its *policy* is switched) and sets a :class:`Policy`: the paths
-plugin code may not touch (the data home, the suite's store roots, the pretraining cache, the results
+plugin code may not touch (the data home's suites, the store roots, the pretraining cache, the results
 store) and the few it may (the task's own ``cache_dir``). The policy is only *active* while control is
 inside plugin code: the runner wraps every call into a method (importing its module, constructing it,
 ``pretrain``, deep-copying the pretrained state, ``adapt``, ``predict``) in :func:`plugin_code`, and

@@ -9,6 +9,8 @@ same code, not a copy of it.
 
 from __future__ import annotations
 
+import re
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -64,6 +66,14 @@ def optimizer(params: list[torch.Tensor], config: BCConfig) -> tuple[torch.optim
     return opt, torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
 
 
+def step_schedule(sched: torch.optim.lr_scheduler.LRScheduler) -> None:
+    """End an epoch of the lr schedule. An empty support has epochs without an optimiser step, which
+    is meant (the schedule still runs its course), so torch's warning about that order is silenced."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", re.escape("Detected call of `lr_scheduler.step()` before"), UserWarning)
+        sched.step()
+
+
 def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | torch.Tensor, config: BCConfig,
         seed: int, params: Iterable[nn.Parameter] | None = None) -> FitResult:
     """Minimise the MSE between ``net(obs)`` and ``actions`` with ``config``'s schedule.
@@ -98,6 +108,6 @@ def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | to
             total += float(loss.detach()) * len(idx)
             steps += 1
         losses.append(total / max(n, 1))
-        sched.step()
+        step_schedule(sched)
     net.eval()
     return FitResult(losses, lrs, steps)

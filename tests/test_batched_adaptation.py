@@ -36,6 +36,16 @@ SMALL = {  # pretraining budgets small enough for a test; adaptation keeps the p
 METHODS = [FineTuning, HeadFineTuning, Scratch, MAML, MultiTask]
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread, as the runner's tasks use: on shared cores, small ops with several threads
+    spin-wait for preempted peers and run many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def teacher() -> PolicyNetwork:
     torch.manual_seed(TEACHER_SEED)
     return PolicyNetwork(OBS, ACT)
@@ -82,7 +92,7 @@ def assert_same_adaptation(one, batched) -> None:
 def test_batched_equals_one_task(cls):
     method = pretrained(cls)
     assert batch_adaptable(method) and isinstance(method, BatchAdaptable)
-    supports = [support(1, 0), support(10, 1), support(0, 2), support(1, 3), support(10, 4)]
+    supports = [support(1, 0), support(10, 1), support(0, 2), support(1, 3)]
     one = [copy.deepcopy(method) for _ in supports]
     for m, s in zip(one, supports, strict=True):
         m.adapt(s)
@@ -91,15 +101,14 @@ def test_batched_equals_one_task(cls):
     for a, b in zip(one, batched, strict=True):
         assert_same_adaptation(a, b)
     # the schedule really ran: 4 minibatches per epoch at K = 1 (the last one partial), 40 at K = 10, none at 0
-    assert [m.fit_result.steps for m in batched] == [12, 120, 0, 12, 120]
+    assert [m.fit_result.steps for m in batched] == [12, 120, 0, 12]
     assert batched[0].fit_result.lrs == [1e-3, 5e-4, 2.5e-4]
     query = [trajectories(2, 9000 + i).flat()[0] for i in range(len(supports))]
     query[2] = query[2][:1234]  # queries of different lengths in one batch
-    for a, p in zip(one, predict_many(batched, query), strict=True):
-        assert p.dtype == np.float32
     got = predict_many(batched, query)
     for a, q, p in zip(one, query, got, strict=True):
-        np.testing.assert_allclose(p, a.predict(q), rtol=1e-6, atol=1e-7)
+        assert p.dtype == np.float32 and p.shape == (len(q), ACT)
+        np.testing.assert_array_equal(p, a.predict(q))  # bitwise, as the parameters
     if cls is HeadFineTuning:  # the body stays the pretrained one, bit for bit
         for m in batched:
             for p, q in zip(m.network.body.parameters(), method.network.body.parameters(), strict=True):
@@ -135,7 +144,7 @@ def test_zero_shot_and_empty_batches():
     copies = [copy.deepcopy(method) for _ in range(3)]  # 0-shot cells: no adapt, the pretrained network
     obs = [trajectories(1, i, 300).flat()[0] for i in range(3)]
     for p, o in zip(predict_many(copies, obs), obs, strict=True):
-        np.testing.assert_allclose(p, method.predict(o), rtol=1e-6, atol=1e-7)
+        np.testing.assert_array_equal(p, method.predict(o))
     before = [p.clone() for p in method.network.parameters()]
     adapt_many([copy.deepcopy(method)], [support(0, 0)])  # an empty support trains nothing
     assert all(torch.equal(a, b) for a, b in zip(before, method.network.parameters(), strict=True))

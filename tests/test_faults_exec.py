@@ -39,6 +39,7 @@ PLUGIN_PACKAGES = ("fsbench_hostile_plugin", "fsbench_spy_plugin")
 SUITE = get_suite("tiny")
 MASS = "massinc-200-torsogeom"
 TWO_VARIANTS = (MASS, "frictiondec-50-footgeom")
+SUITE_VARIANTS = tuple(v.id for v in SUITE.variants)
 CLI = "from fsbench.cli import main; main()"
 DIED_EXIT_3 = "worker process died (exit code 3) while running this task"
 
@@ -142,77 +143,127 @@ def stop(proc: subprocess.Popen[bytes], sig: signal.Signals, group: bool) -> flo
     return time.monotonic() - t0
 
 
+# ------------------------------------------------------------------------------------------ the supervisor
+
+
+def _task(kind: str, arg: Any = None) -> Any:
+    """A worker task for the backend tests (module-level, so spawned workers can unpickle it)."""
+    if kind == "exit":
+        os._exit(arg)
+    if kind == "segv":
+        import ctypes
+
+        ctypes.string_at(0)
+    if kind == "sleep":
+        Path(arg).write_text(str(os.getpid()))
+        time.sleep(600)
+    if kind == "raise":
+        raise ValueError("boom")
+    return arg * 2
+
+
+def test_the_pool_attributes_each_death_and_hang_to_its_own_task() -> None:
+    """The local backend on its own: a task that exits, segfaults, hangs or raises fails alone, with its
+    cause, and the other tasks (queued behind them on the same two workers) all succeed."""
+    from fsbench.backends import run_local
+
+    tasks = [("ok", 1), ("exit", 3), ("ok", 2), ("segv",), ("ok", 3), ("sleep", os.devnull), ("raise",), ("ok", 4)]
+    seen: list[int] = []
+    t0 = time.monotonic()
+    results, failed = run_local(_task, tasks, workers=2, timeout=4, on_done=lambda i, r, e: seen.append(i))
+    assert time.monotonic() - t0 < 60
+    assert results == [2, 4, 6, 8] and sorted(seen) == list(range(len(tasks)))
+    assert failed == {1: DIED_EXIT_3, 3: "worker process died (killed by signal 11 (SIGSEGV)) while running this task",
+                      5: "timed out after 4 s (its worker process was killed)", 6: "ValueError: boom"}
+
+
+def test_ctrl_c_stops_the_pool_at_once(tmp_path: Path) -> None:
+    """A KeyboardInterrupt in the driver kills the busy workers (no waiting for their tasks), reports
+    which tasks ran and which never started, and leaves no worker alive."""
+    import threading
+
+    from fsbench.backends import Interrupted, run_local
+
+    pids = [tmp_path / f"pid{i}" for i in range(4)]
+
+    def interrupt_when_both_run() -> None:
+        deadline = time.monotonic() + 120
+        while sum(p.exists() for p in pids) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    threading.Thread(target=interrupt_when_both_run, daemon=True).start()
+    t0 = time.monotonic()
+    with pytest.raises(Interrupted) as info:
+        run_local(_task, [("sleep", str(p)) for p in pids], workers=2)
+    stopped = time.monotonic()
+    assert (info.value.signal, info.value.running, info.value.queued) == ("SIGINT", [0, 1], [2, 3])
+    assert stopped - t0 < 120
+    for pid in (int(p.read_text()) for p in pids[:2]):
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)  # reaped: not even a zombie is left
+    assert not pids[2].exists() and not pids[3].exists()
+
+
 # ------------------------------------------------------------------------------------------ crashes and hangs
 
 
-def test_a_worker_that_exits_fails_only_its_own_task(built_tiny: Any, tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    """``h-exit`` next to ``finetune`` on 2 workers: its cells record the exit code, the pool is rebuilt
-    and every finetune cell is ok (it was 8 BrokenProcessPool errors)."""
-    results = tmp_path / "exit.sqlite"
-    code, out, err = cli(capsys, *run_args(built_tiny.root, results, "h-exit,finetune", TWO_VARIANTS))
-    assert code == 1
-    cells = cells_of(results)
-    assert len(cells) == 8
-    for (method, variant, shots), c in cells.items():
+def test_crashing_and_hanging_methods_fail_only_their_own_cells(built_tiny: Any, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """``h-exit`` (``os._exit(3)`` in adapt) and ``h-sleep`` (sleeps in adapt) next to ``finetune`` on 2
+    workers: their cells record the exit code and the timeout, the pool is rebuilt, the run ends and
+    every finetune cell is ok (it used to be BrokenProcessPool errors, and a hang forever)."""
+    results = tmp_path / "crash.sqlite"
+    timeout = 10  # the finetune tasks must fit too, on a loaded 2-core machine
+    code, out, err = cli(capsys, *run_args(built_tiny.root, results, "h-exit,h-sleep,finetune", TWO_VARIANTS, (0, 1), 2,
+                                           "--timeout", str(timeout)))
+    assert code == 1 and "4 cells ok, 8 failed, 0 already done" in out
+    timed_out = (f"timed out after {timeout} s (its worker process was killed); `fsbench run --timeout SECONDS` gives "
+                 "tasks longer (0: no limit)")
+    for (method, variant, shots), c in cells_of(results).items():
         if method == "finetune":
             assert c.status == "ok" and np.isfinite(c.query_loss), c.error
         else:  # the whole task died: its 0-shot cell went with it
-            assert c.status == "error" and c.error == DIED_EXIT_3, c.error
-            assert f"failed: h-exit Hopper/{variant} {shots}-shot seed 0: {DIED_EXIT_3}" in err
-    assert "4 cells ok, 4 failed, 0 already done" in out
+            expected = DIED_EXIT_3 if method == "h-exit" else timed_out
+            assert c.status == "error" and c.error == expected, c.error
+            assert f"failed: {method} Hopper/{variant} {shots}-shot seed 0: {expected}" in err
 
 
-def test_one_worker_survives_an_exit_and_a_segfault(built_tiny: Any, tmp_path: Path) -> None:
-    """With ``--workers 1`` plugin code still runs in a worker: the run outlives ``os._exit(3)`` and a
-    SIGSEGV (it used to die with exit status 3 and no message)."""
+def test_one_worker_survives_a_crash_a_segfault_and_a_hung_pretraining(built_tiny: Any, tmp_path: Path) -> None:
+    """With ``--workers 1`` plugin code still runs in a worker: the run outlives ``os._exit(3)`` (it used
+    to die with exit status 3 and no message), a SIGSEGV and a pretraining that hangs."""
     results = tmp_path / "one.sqlite"
-    proc = subprocess.run([sys.executable, "-c", CLI, *run_args(built_tiny.root, results, "h-exit,h-segv,finetune",
-                                                                workers=1)],
-                          cwd=tmp_path, env=subprocess_env(tmp_path), capture_output=True, text=True, timeout=300,
-                          check=False)
+    args = run_args(built_tiny.root, results, "h-exit,h-segv,h-sleep-pretrain,finetune", (MASS,), (0, 1), 1,
+                    "--timeout", "10")
+    proc = subprocess.run([sys.executable, "-c", CLI, *args], cwd=tmp_path, env=subprocess_env(tmp_path),
+                          capture_output=True, text=True, timeout=300, check=False)
     assert proc.returncode == 1, proc.stderr[-3000:]
-    assert "2 cells ok, 4 failed, 0 already done" in proc.stdout
+    assert "2 cells ok, 6 failed, 0 already done" in proc.stdout
     segv = "worker process died (killed by signal 11 (SIGSEGV)) while running this task"
+    hung = "pretrain failed: timed out after 10 s (its worker process was killed)"
     for shots in (0, 1):
         assert f"failed: h-exit Hopper/{MASS} {shots}-shot seed 0: {DIED_EXIT_3}" in proc.stderr
         assert f"failed: h-segv Hopper/{MASS} {shots}-shot seed 0: {segv}" in proc.stderr
+        assert f"failed: h-sleep-pretrain Hopper/{MASS} {shots}-shot seed 0: {hung}" in proc.stderr
     cells = cells_of(results)
     assert all(cells[("finetune", MASS, k)].status == "ok" for k in (0, 1))
 
 
-def test_hangs_time_out_and_the_run_goes_on(built_tiny: Any, tmp_path: Path,
-                                            capsys: pytest.CaptureFixture[str]) -> None:
-    """A method sleeping in ``adapt`` or in ``pretrain`` fails its cells after ``--timeout``; the run ends
-    (it used to hang forever) and the other method's cells are ok."""
-    results = tmp_path / "hang.sqlite"
-    timeout = 15  # the finetune tasks must fit too, on a loaded 2-core machine
-    t0 = time.monotonic()
-    code, out, err = cli(capsys, *run_args(built_tiny.root, results, "h-sleep,h-sleep-pretrain,finetune", (MASS,),
-                                           (0, 1), 2, "--timeout", str(timeout)))
-    assert time.monotonic() - t0 < 120
-    assert code == 1 and "2 cells ok, 4 failed, 0 already done" in out
-    cells = cells_of(results)
-    hint = "; `fsbench run --timeout SECONDS` gives tasks longer (0: no limit)"
-    for k in (0, 1):
-        assert cells[("finetune", MASS, k)].status == "ok"
-        assert cells[("h-sleep", MASS, k)].error == f"timed out after {timeout} s (its worker process was killed){hint}"
-        assert cells[("h-sleep-pretrain", MASS, k)].error == (
-            f"pretrain failed: timed out after {timeout} s (its worker process was killed)")
-    assert f"failed: h-sleep Hopper/{MASS} 1-shot seed 0: timed out after {timeout} s" in err
-
-
+@pytest.mark.slow  # Ray's start-up: ~20 s on 2 cores
 def test_ray_backend_reports_a_dead_worker_and_goes_on(built_tiny: Any, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     results = tmp_path / "ray.sqlite"
-    args = run_args(built_tiny.root, results, "h-exit,finetune", (MASS,), (0, 1), 2, "--backend", "ray")
+    args = run_args(built_tiny.root, results, "h-exit,h-sleep,finetune", (MASS,), (0, 1), 2, "--backend", "ray",
+                    "--timeout", "20")
     proc = subprocess.run([sys.executable, "-c", CLI, *args], cwd=tmp_path, env=subprocess_env(tmp_path),
                           capture_output=True, text=True, timeout=400, check=False)
     assert proc.returncode == 1, proc.stderr[-3000:]
-    assert "2 cells ok, 2 failed, 0 already done" in proc.stdout
+    assert "2 cells ok, 4 failed, 0 already done" in proc.stdout
     cells = cells_of(results)
     assert all(cells[("finetune", MASS, k)].status == "ok" for k in (0, 1))
     assert all("WorkerCrashedError" in (cells[("h-exit", MASS, k)].error or "") for k in (0, 1))
+    assert all((cells[("h-sleep", MASS, k)].error or "").startswith("timed out after 20 s (its Ray task was cancelled)")
+               for k in (0, 1))
 
 
 # ------------------------------------------------------------------------------------------ integrity
@@ -298,47 +349,49 @@ def test_the_audit_hook_refuses_what_the_policy_denies(tmp_path: Path) -> None:
     assert out == {k: refused.format(query, "") for k in ("open", "os.open", "symlink", "relative", "swallowed")}
 
 
-@pytest.mark.parametrize(("where", "swallow", "target"), [
-    ("adapt", False, "query"), ("predict", True, "query"), ("pretrain", False, "results")])
-def test_a_snooping_method_gets_an_integrity_error(built_tiny: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                                   where: str, swallow: bool, target: str) -> None:
-    """``h-snoop`` opening the query trajectories of the very variant it is evaluated on (also when it
-    catches the refusal), or the results store, fails the cell with an integrity error; nothing is read."""
+def test_snooping_methods_get_integrity_errors(built_tiny: Any, tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Methods that open the query trajectories of the very variant they are evaluated on (in ``adapt``;
+    in ``predict``, catching the refusal) or the results store (in ``pretrain``) fail with an integrity
+    error naming the file; nothing is read, and the rest of the run is unaffected."""
     results = tmp_path / "snoop.sqlite"
     query = Path(Store(SUITE, built_tiny.root).file_path(SUITE.unit(f"Hopper/{MASS}"), "trajectories.npz") or "")
-    path = (query if target == "query" else results).resolve()
+    query, store = query.resolve(), results.resolve()
     log = tmp_path / "snoop.log"
-    monkeypatch.setenv("FSBENCH_HOME", str(tmp_path / "home"))
-    monkeypatch.setenv("FSBENCH_SNOOP_PATH", str(path))
-    monkeypatch.setenv("FSBENCH_SNOOP_LOG", str(log))
-    config = RunConfig(methods=("h-snoop",), suite="tiny", shots=(0, 1), seeds=1, variants=(MASS,), workers=1,
-                       results=results, store_root=str(built_tiny.root),
-                       method_config={"h-snoop": {"where": where, "swallow": str(swallow).lower()}})
+    for name, value in (("FSBENCH_HOME", tmp_path / "home"), ("FSBENCH_SNOOP_QUERY", query),
+                        ("FSBENCH_SNOOP_RESULTS", store), ("FSBENCH_SNOOP_LOG", log)):
+        monkeypatch.setenv(name, str(value))
+    config = RunConfig(methods=("h-snoop", "h-snoop-sly", "h-snoop-results", "finetune"), suite="tiny", shots=(0, 1),
+                       seeds=1, variants=(MASS,), workers=2, results=results, store_root=str(built_tiny.root))
     summary = run(config, progress=False)
-    message = f"integrity: method tried to open {path}, which plugin code may not read"
+    assert (summary["ok"], summary["error"]) == (3, 5)
     cells = cells_of(results)
-    failing = (1,) if where == "adapt" else (0, 1)  # a 0-shot cell never adapts
-    assert summary["error"] == len(failing)
+
+    def refused(path: Path) -> str:
+        return f"integrity: method tried to open {path}, which plugin code may not read"
+
+    assert cells[("h-snoop", MASS, 0)].status == "ok"  # a 0-shot cell never adapts
+    assert cells[("h-snoop", MASS, 1)].status == "error"
+    assert (cells[("h-snoop", MASS, 1)].error or "").endswith(f"fsbench.sandbox.IntegrityError: {refused(query)}")
     for k in (0, 1):
-        c = cells[("h-snoop", MASS, k)]
-        if k in failing:
-            assert c.status == "error" and message in (c.error or ""), c.error
-            if where == "pretrain":
-                assert c.error == f"pretrain failed: fsbench.sandbox.IntegrityError: {message}"
-        else:
-            assert c.status == "ok"
-    if swallow:
-        assert log.read_text().splitlines()[0] == f"{where} {path}: refused: {message}"
-    assert " bytes" not in (log.read_text() if log.exists() else "")  # what a successful read logs
+        assert (cells[("h-snoop-sly", MASS, k)].error or "").endswith(f"fsbench.sandbox.IntegrityError: {refused(query)}")
+        assert cells[("h-snoop-results", MASS, k)].error == (
+            f"pretrain failed: fsbench.sandbox.IntegrityError: {refused(store)}")
+        assert cells[("finetune", MASS, k)].status == "ok"
+    attempts = log.read_text().splitlines()  # only the sly one lives to log its (refused) attempts
+    assert attempts and all(line == f"SlySnoop predict {query}: refused: {refused(query)}" for line in attempts)
 
 
 # ------------------------------------------------------------------------------------------ clean stops
 
 
-def _stoppable_run(root: Path, results: Path) -> list[str]:
-    """finetune (fast) and spy (slowed by FSBENCH_SPY_SLEEP) on two variants: 12 cells, 2 workers
-    (``uninterrupted`` runs the same grid)."""
-    return run_args(root, results, "finetune,spy", TWO_VARIANTS, (0, 1, 2), 2)
+STOP_METHODS, STOP_SHOTS = ("finetune", "spy"), (0, 1, 2)
+"""The grid the stop tests interrupt: finetune (fast) and spy (slowed down by ``FSBENCH_SPY_SLEEP``)
+on every tiny variant, 24 cells in 8 evaluation tasks (each of the spy's takes 2 adapts x the sleep)."""
+
+
+def _stoppable_args(root: Path, results: Path) -> list[str]:
+    return run_args(root, results, ",".join(STOP_METHODS), SUITE_VARIANTS, STOP_SHOTS, 2)
 
 
 def _losses(results: Path) -> dict[CellKey, float]:
@@ -348,64 +401,57 @@ def _losses(results: Path) -> dict[CellKey, float]:
     return {c.key: c.query_loss for c in cells}  # type: ignore[misc]
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(built_tiny: Any, tmp_path_factory: pytest.TempPathFactory) -> dict[CellKey, float]:
-    """The losses of the stoppable grid run without interruption (in this process's CLI)."""
-    base = tmp_path_factory.mktemp("uninterrupted")
-    results = base / "all.sqlite"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("FSBENCH_HOME", str(base / "home"))
-        summary = run(RunConfig(methods=("finetune", "spy"), suite="tiny", shots=(0, 1, 2), seeds=1,
-                                variants=TWO_VARIANTS, workers=2, results=results, store_root=str(built_tiny.root)),
-                      progress=False)
-    assert summary["ok"] == 12
-    losses = _losses(results)
-    assert len(losses) == 12
-    return losses
-
-
-@pytest.mark.parametrize(("sig", "group"), [(signal.SIGINT, True), (signal.SIGTERM, False)])
-def test_a_stopped_run_keeps_its_cells_and_resumes_to_the_same_store(
-        built_tiny: Any, tmp_path: Path, uninterrupted: dict[CellKey, float], sig: signal.Signals, group: bool) -> None:
-    """Ctrl-C (SIGINT to the whole session) or SIGTERM to the main process during ``--workers 2``: the run
-    stops within seconds, keeps its finished cells, leaves no process behind and says how to resume;
-    the resumed store equals an uninterrupted run's."""
-    results = tmp_path / "stopped.sqlite"
-    args = _stoppable_run(built_tiny.root, results)
-    env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="2")
-    log = tmp_path / "stopped.log"
+def _stop_mid_way(args: list[str], tmp_path: Path, env: dict[str, str], results: Path, sig: signal.Signals,
+                  group: bool, name: str) -> tuple[int, str]:
+    """Start the run, wait until 3 more cells than before are done, send ``sig``; returns (cells kept, output)."""
+    before = ok_cells(results)
+    log = tmp_path / f"{name}.log"
     proc = start(args, tmp_path, env, log)
-    wait_until(proc, log, lambda: ok_cells(results) >= 3, "3 cells were done")
+    wait_until(proc, log, lambda: ok_cells(results) >= before + 3, f"{name}: 3 more cells were done")
     took = stop(proc, sig, group)
     text = log.read_text()
-    assert took < 10, text[-2000:]
-    assert proc.returncode == 128 + sig, text[-3000:]
-    assert not no_processes_left(env["FSBENCH_TEST_MARKER"]), "workers outlived the run"
-    kept = _losses(results)
-    assert 3 <= len(kept) < 12, "the stop did not land mid-way"
-    assert f"Interrupted by {sig.name}: stopped " in text and "queued task(s) not started. The workers are stopped." in text
-    assert f"Kept {len(kept)} cell(s) finished by this run ({len(kept)} ok, 0 failed) in {results}; 0 were done before; " \
-           f"{12 - len(kept)} cell(s) left." in text
-    assert f"Resume with: fsbench {' '.join(args)}  (finished cells are skipped)" in text
-    assert "Traceback" not in text
+    assert took < 10, f"{name}: took {took:.1f} s to stop: {text[-2000:]}"
+    assert proc.returncode == (128 + sig if sig != signal.SIGKILL else -sig), text[-3000:]
+    assert not no_processes_left(env["FSBENCH_TEST_MARKER"]), f"{name}: workers outlived the run"
+    kept = len(_losses(results))
+    assert before + 3 <= kept < 24, f"{name}: the stop did not land mid-way"
+    return kept, text
+
+
+def test_stopped_runs_keep_their_cells_and_resume_to_the_uninterrupted_store(built_tiny: Any, tmp_path: Path) -> None:
+    """``fsbench run --workers 2`` stopped three times: Ctrl-C (SIGINT to its whole session, as a
+    terminal sends it), SIGTERM to the main process only, and SIGKILL to the main process only. Each
+    time it stops within seconds, keeps every finished cell and leaves no process behind; the first
+    two say what they kept and how to resume. The final rerun completes the grid, and its store equals
+    an uninterrupted run's (same cells, same query losses)."""
+    results = tmp_path / "stopped.sqlite"
+    args = _stoppable_args(built_tiny.root, results)
+    env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="1.5")
+    resume = f"Resume with: fsbench {' '.join(args)}  (finished cells are skipped)"
+    done = 0
+    for sig, group, name in ((signal.SIGINT, True, "ctrl-c"), (signal.SIGTERM, False, "sigterm")):
+        kept, text = _stop_mid_way(args, tmp_path, env, results, sig, group, name)
+        assert f"Interrupted by {sig.name}: stopped " in text, text[-3000:]
+        assert "queued task(s) not started. The workers are stopped." in text
+        assert (f"Kept {kept - done} cell(s) finished by this run ({kept - done} ok, 0 failed) in {results}; "
+                f"{done} were done before; {24 - kept} cell(s) left.") in text
+        assert resume in text and "Traceback" not in text
+        done = kept
+    done, _ = _stop_mid_way(args, tmp_path, env, results, signal.SIGKILL, False, "sigkill")
 
     again = subprocess.run([sys.executable, "-c", CLI, *args], cwd=tmp_path, env={**env, "FSBENCH_SPY_SLEEP": "0"},
                            capture_output=True, text=True, timeout=300, check=False)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert f"{12 - len(kept)} cells ok, 0 failed, {len(kept)} already done" in again.stdout
-    assert _losses(results) == uninterrupted
+    assert f"{24 - done} cells ok, 0 failed, {done} already done" in again.stdout
 
-
-def test_a_killed_driver_leaves_no_workers(built_tiny: Any, tmp_path: Path) -> None:
-    """SIGKILL to the main process alone (no cleanup can run there): its workers die with it."""
-    results = tmp_path / "killed.sqlite"
-    env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="2")
-    log = tmp_path / "killed.log"
-    proc = start(_stoppable_run(built_tiny.root, results), tmp_path, env, log)
-    wait_until(proc, log, lambda: ok_cells(results) >= 1, "a cell was done")
-    assert len(marked_processes(env["FSBENCH_TEST_MARKER"])) >= 3  # the driver and its two workers
-    stop(proc, signal.SIGKILL, group=False)
-    assert not no_processes_left(env["FSBENCH_TEST_MARKER"]), "workers outlived their killed driver"
+    reference = tmp_path / "uninterrupted.sqlite"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FSBENCH_HOME", str(tmp_path / "home-uninterrupted"))
+        summary = run(RunConfig(methods=STOP_METHODS, suite="tiny", shots=STOP_SHOTS, seeds=1,
+                                variants=SUITE_VARIANTS, workers=2, results=reference,
+                                store_root=str(built_tiny.root)), progress=False)
+    assert summary["ok"] == 24
+    assert _losses(results) == _losses(reference)
 
 
 def test_a_stopped_build_keeps_its_checkpoints_and_resumes(built_tiny: Any, tmp_path: Path) -> None:

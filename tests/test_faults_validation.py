@@ -106,7 +106,7 @@ def test_out_of_range_method_config_is_refused_before_anything_runs(tmp_path: Pa
 
 def test_config_helper_for_third_parties() -> None:
     from fsbench_methods import MAML
-    from fsbench_validation_plugin import RangedConfig
+    from fsbench_validation_plugin.ranged import RangedConfig
 
     with pytest.raises(ConfigRangeError, match=r"MAML.Config.adapt_epochs=-1 is out of range \(allowed: >= 0"):
         MAML.Config(adapt_epochs=-1)  # refused where it is built, not only by the CLI
@@ -351,7 +351,7 @@ def test_pickle_entry_with_a_wrong_checksum_is_never_unpickled(built_tiny: Any, 
     code, _, err = cli(capsys, *run_args(built_tiny.root, results, "example", "0,1", "--force"))
     assert code == 0, err
     warnings = [line for line in err.splitlines() if line.startswith("warning: pretrain cache entry")]
-    assert len(warnings) == 1 and str(entry) in warnings[0] and "sha256" in warnings[0], err
+    assert len(warnings) == 1 and str(entry) in warnings[0] and "checksum file" in warnings[0], err
     assert not marker.exists()
     assert all(c.status == "ok" for c in cells(results).values())
     assert entry.read_bytes() != payload  # recomputed
@@ -396,6 +396,13 @@ def test_cache_entry_of_another_config_is_not_used(tmp_path: Path) -> None:
     path = tmp_path / "e.pkl"
     pretrain_cache.save(path, method, name="scratch", config_hash="a" * 16, device="cpu", overrides={})
     assert pretrain_cache.usable(path, name="scratch", config_hash="a" * 16)
+    payload = path.with_suffix(".safetensors")
+    whole = payload.read_bytes()
+    payload.write_bytes(whole[:-1] + bytes([whole[-1] ^ 1]))  # one flipped bit, same size
+    flipped: list[str] = []
+    assert not pretrain_cache.usable(path, name="scratch", config_hash="a" * 16, warn=flipped.append)
+    assert len(flipped) == 1 and "sha256" in flipped[0] and str(payload) in flipped[0]
+    pretrain_cache.save(path, method, name="scratch", config_hash="a" * 16, device="cpu", overrides={})
     lines: list[str] = []
     assert not pretrain_cache.usable(path, name="scratch", config_hash="b" * 16, warn=lines.append)
     assert len(lines) == 1 and "belongs to method 'scratch' config 'aaaaaaaaaaaaaaaa'" in lines[0]

@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from fsbench.batched import fit_batch, predict_stacked
 from fsbench.method import PretrainContext, Support, check_config, ranged
 from fsbench.policy import PolicyNetwork
-from fsbench.batched import fit_batch, predict_stacked
 from fsbench.training import BCConfig, FitResult, fit
 
 

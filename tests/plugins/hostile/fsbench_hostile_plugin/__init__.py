@@ -5,10 +5,12 @@ Each predicts zeros unless it is the one misbehaving; none imports fsbench.
 - ``h-exit``: ``adapt`` ends its process with ``os._exit(3)`` (no exception, no cleanup).
 - ``h-segv``: ``adapt`` dereferences a null pointer through ``ctypes`` (a real SIGSEGV).
 - ``h-sleep`` / ``h-sleep-pretrain``: sleep ``Config.seconds`` in ``adapt`` / in ``pretrain``.
-- ``h-snoop``: opens the file ``$FSBENCH_SNOOP_PATH`` (a test points it at the query trajectories of
-  the variant being evaluated, or at the results store) in ``pretrain``, ``adapt`` or ``predict``
-  (``Config.where``); with ``swallow=True`` it catches the error and carries on, as a sly method
-  would. It records what it could read in ``$FSBENCH_SNOOP_LOG`` (one line per attempt).
+- ``h-snoop``: opens the file ``$FSBENCH_SNOOP_QUERY`` (a test points it at the query trajectories
+  of the variant being evaluated) in ``adapt``; its Config picks ``where`` (``pretrain``, ``adapt``
+  or ``predict``), ``target`` (``query``, or ``results``: ``$FSBENCH_SNOOP_RESULTS``) and
+  ``swallow`` (catch the refusal and carry on, as a sly method would). ``h-snoop-sly`` reads the
+  query in ``predict`` and swallows the refusal; ``h-snoop-results`` reads the results store in
+  ``pretrain``. Each records what it could read in ``$FSBENCH_SNOOP_LOG`` (one line per attempt).
 """
 
 from __future__ import annotations
@@ -83,17 +85,19 @@ class SleepPretrain(Sleep):
 
 
 class Snoop(_Zeros):
-    """Tries to read ``$FSBENCH_SNOOP_PATH`` in ``Config.where``."""
+    """Tries to read ``$FSBENCH_SNOOP_<TARGET>`` in ``Config.where``."""
 
     @dataclass(frozen=True)
     class Config:
         where: str = "adapt"
         """``pretrain``, ``adapt`` or ``predict``."""
+        target: str = "query"
+        """Which file: ``$FSBENCH_SNOOP_QUERY`` or ``$FSBENCH_SNOOP_RESULTS``."""
         swallow: bool = False
         """Catch the refusal and carry on."""
 
     def _snoop(self, where: str) -> None:
-        path = os.environ.get("FSBENCH_SNOOP_PATH")
+        path = os.environ.get(f"FSBENCH_SNOOP_{self.config.target.upper()}")
         if where != self.config.where or not path:
             return
         try:
@@ -106,7 +110,7 @@ class Snoop(_Zeros):
         log = os.environ.get("FSBENCH_SNOOP_LOG")
         if log:
             with open(log, "a") as fh:
-                fh.write(f"{where} {path}: {got}\n")
+                fh.write(f"{type(self).__name__} {where} {path}: {got}\n")
 
     def pretrain(self, ctx: Any) -> None:
         super().pretrain(ctx)
@@ -118,3 +122,23 @@ class Snoop(_Zeros):
     def predict(self, obs: np.ndarray) -> np.ndarray:
         self._snoop("predict")
         return super().predict(obs)
+
+
+class SlySnoop(Snoop):
+    """Reads the query in ``predict`` and swallows the refusal."""
+
+    @dataclass(frozen=True)
+    class Config:
+        where: str = "predict"
+        target: str = "query"
+        swallow: bool = True
+
+
+class ResultsSnoop(Snoop):
+    """Reads the results store in ``pretrain``."""
+
+    @dataclass(frozen=True)
+    class Config:
+        where: str = "pretrain"
+        target: str = "results"
+        swallow: bool = False

@@ -2,8 +2,8 @@
 
 - ``out-of-range-step``: predicts zeros for a batch but 2.0 (outside the [-1, 1] action space) for a
   single observation, i.e. only while a reward episode steps the env.
-- ``ranged-config``: zeros, with a ``gain`` hyperparameter declared in ``(0, 10]`` through fsbench's
-  public helper, as a third party would declare it.
+- ``ranged-config`` (``ranged.py``, the only module importing fsbench): zeros, with a ``gain``
+  hyperparameter declared in ``(0, 10]`` through fsbench's public helper, as a third party would.
 """
 
 from __future__ import annotations
@@ -12,8 +12,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from fsbench.method import check_config, ranged
 
 
 class _Zeros:
@@ -45,15 +43,3 @@ class OutOfRangeStep(_Zeros):
     def predict(self, obs: np.ndarray) -> np.ndarray:
         out = super().predict(obs)
         return out + 2.0 if len(obs) == 1 else out
-
-
-class RangedConfig(_Zeros):
-    """Declares the range of its one hyperparameter with fsbench's helper."""
-
-    @dataclass(frozen=True)
-    class Config:
-        gain: float = ranged(1.0, gt=0, le=10)
-        """Output gain (any value in (0, 10])."""
-
-        def __post_init__(self) -> None:
-            check_config(self)
