@@ -305,10 +305,10 @@ class LocalPool:
                 out.tick()
         except KeyboardInterrupt as exc:
             running = sorted(w.task for w in busy if w.task is not None)
-            for worker in busy:
+            for worker in busy + self._idle:  # no waiting for anyone: a stop must be quick
                 worker.kill()
             busy.clear()
-            self.close()
+            self._idle.clear()
             stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
             stopped.running, stopped.queued = running, list(queue)
             if stopped is exc:

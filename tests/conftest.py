@@ -16,6 +16,19 @@ def _fsbench_home(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Tests run torch on one thread, as every runner task does (:func:`fsbench.runner.worker_torch_settings`):
+    these small networks gain nothing from more, and on a loaded 2-core machine torch's worker threads
+    spin-wait for preempted peers (a batched-SAC test took 10x longer with 2 threads)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _mujoco_warnings_to_stderr():
     """MuJoCo writes its warnings (e.g. HalfCheetah-v5's deprecated ``settotalmass``) to MUJOCO_LOG.TXT in
     the working directory unless a handler is set; send them to (captured) stderr instead."""

@@ -476,10 +476,11 @@ def test_a_stopped_build_keeps_its_checkpoints_and_resumes(built_tiny: Any, tmp_
     steps = {u.key: checkpoint_steps(store, u) for u in todo[:2]}
     assert max(steps.values()) >= 200
     assert read_progress(store, todo[2]) is None and store.manifest(todo[2]) is None  # never started
-    assert "Interrupted by SIGINT: the workers are stopped. 0 unit(s) built and stored; 2 in progress stopped (kept " \
-           "their last checkpoint: " in text and "1 queued unit(s) not started." in text
+    assert "Interrupted by SIGINT: the workers are stopped. 0 unit(s) built and stored; 2 in progress stopped (" in text
+    assert "1 queued unit(s) not started." in text
     for key, n in steps.items():
-        assert (f"{key} at {n} SAC steps" if n else f"{key} before its first checkpoint") in text
+        assert (f"{key}: resumes from its checkpoint at {n} SAC steps" if n else f"{key}: no checkpoint yet, starts over") \
+            in text
     assert f"Resume with: fsbench {' '.join(args)}  (finished units are skipped; SAC resumes from its checkpoint)" in text
 
     again = subprocess.run([sys.executable, "-c", CLI, *args], cwd=tmp_path, env=env, capture_output=True, text=True,

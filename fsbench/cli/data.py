@@ -195,10 +195,10 @@ def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, add
             report = build(suite, backend=backend, workers=workers, only=only, root=root, address=address,
                            progress=progress)
     except BuildInterrupted as stop:  # what was kept, and how to go on
-        steps = ", ".join(f"{k} at {n} SAC steps" if n else f"{k} before its first checkpoint"
+        steps = "; ".join(f"{k}: resumes from its checkpoint at {n} SAC steps" if n else f"{k}: no checkpoint yet, starts over"
                           for k, n in stop.in_progress.items())
-        click.echo(f"Interrupted by {stop.signal}: the workers are stopped. {len(stop.built)} unit(s) built and stored; "
-                   f"{len(stop.in_progress)} in progress stopped (kept their last checkpoint{': ' + steps if steps else ''}); "
+        click.echo(f"\nInterrupted by {stop.signal}: the workers are stopped. {len(stop.built)} unit(s) built and stored; "
+                   f"{len(stop.in_progress)} in progress stopped{' (' + steps + ')' if steps else ''}; "
                    f"{len(stop.queued_units)} queued unit(s) not started.", err=True)
         argv = sys.argv[1:] if sys.argv[1:3] == ["data", "build"] else ["data", "build", "--suite", suite.name]
         click.echo(f"Resume with: fsbench {shlex.join(argv)}  (finished units are skipped; SAC resumes from its "

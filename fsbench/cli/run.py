@@ -66,7 +66,7 @@ def _report_stop(stop: RunInterrupted) -> None:
     """What an interrupted run kept, and the command that completes it."""
     kept = stop.kept_ok + stop.kept_error
     running = f"stopped {len(stop.running)} running task(s)" if stop.running else "no task was running"
-    click.echo(f"Interrupted by {stop.signal}: {running}; {len(stop.queued)} queued task(s) not started. "
+    click.echo(f"\nInterrupted by {stop.signal}: {running}; {len(stop.queued)} queued task(s) not started. "
                "The workers are stopped.", err=True)
     click.echo(f"Kept {kept} cell(s) finished by this run ({stop.kept_ok} ok, {stop.kept_error} failed) in "
                f"{stop.results}; {stop.skipped} were done before; {stop.cells - kept} cell(s) left.", err=True)
