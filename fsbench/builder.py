@@ -22,9 +22,11 @@ checkpoint, so the same command resumes them.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -313,6 +315,36 @@ def _train_batched_groups(store: Store, todo: list[Unit], map_units: Callable[..
     return failed
 
 
+SB3_CHECKPOINT_FILES = ("model.zip", "replay_buffer.pkl")
+"""What an SB3 SAC checkpoint holds; their sha256 go into ``checkpoint.json``."""
+
+
+def _checkpoint_problem(ckpt: Path, state: dict[str, Any]) -> str | None:
+    """Why an SB3 checkpoint must not be loaded (None: it may). SB3 unpickles both files, so they are read
+    only when they are regular files inside the unit's work directory, match the sha256 that
+    ``checkpoint.json`` recorded when this builder wrote them (a checkpoint of an older fsbench has none),
+    and their pickles import nothing beyond what SB3 itself writes (:func:`fsbench.sb3_zip.pickle_globals`,
+    nothing executed). This catches truncated and swapped files, and a planted payload; someone who can
+    rewrite both the files and ``checkpoint.json`` can still make them consistent, but not make them run code."""
+    from fsbench.sb3_zip import TRUSTED_GLOBALS, pickle_globals, pickle_problems
+
+    recorded = state.get("sha256") or {}
+    blobs = {}
+    for name in SB3_CHECKPOINT_FILES:
+        path = ckpt / name
+        if path.is_symlink() or not path.is_file() or ckpt.parent.resolve() != path.resolve().parent.parent:
+            return f"{path} is missing or not a regular file of the work directory"
+        blobs[name] = path.read_bytes()
+        if name in recorded and hashlib.sha256(blobs[name]).hexdigest() != recorded[name]:
+            return f"{path} does not match the sha256 checkpoint.json recorded (truncated or modified)"
+    problems = pickle_problems(blobs["model.zip"])
+    untrusted = sorted({g for g in pickle_globals(blobs["replay_buffer.pkl"])
+                        if g not in TRUSTED_GLOBALS | {"torch.device"}})
+    if untrusted:
+        problems.append(f"replay_buffer.pkl would import {', '.join(untrusted)}")
+    return "; ".join(problems) or None
+
+
 def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any]) -> Any:
     import torch
     from stable_baselines3 import SAC
@@ -329,6 +361,11 @@ def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
         manifest["training"] = {"wall_time_s": 0.0, "resumed_from": []}
     train = manifest.setdefault("training", {"wall_time_s": 0.0, "resumed_from": []})
     device = "cpu"
+    if state is not None and (problem := _checkpoint_problem(work / str(state.get("dir")), state)):
+        print(f"warning: the SAC checkpoint of {unit.key} is unusable, training from step 0: {problem}", file=sys.stderr)
+        state = None
+        manifest["training"] = {"wall_time_s": 0.0, "resumed_from": []}
+        train = manifest["training"]
     if state is not None:
         ckpt = work / state["dir"]
         model = SAC.load(ckpt / "model.zip", env=env, device=device)
@@ -362,7 +399,8 @@ def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
         shutil.rmtree(ckpt, ignore_errors=True)
         os.replace(tmp, ckpt)
         atomic_write_json(ptr, {"steps": steps, "dir": ckpt.name, "wall_time_s": train["wall_time_s"],
-                                "resumed_from": train["resumed_from"]})
+                                "resumed_from": train["resumed_from"],
+                                "sha256": {name: sha256_file(ckpt / name) for name in SB3_CHECKPOINT_FILES}})
         for old in work.glob("ckpt-*"):
             if old != ckpt:
                 shutil.rmtree(old, ignore_errors=True)

@@ -470,3 +470,41 @@ def test_progress_records_the_owner(tmp_path: Path) -> None:
     assert p is not None and p["pid"] == os.getpid() and p["host"] == socket.gethostname()
     assert progress_owner_alive(p) is True
     assert progress_owner_alive({**p, "host": "another-host"}) is None  # a Ray worker elsewhere: can't tell here
+
+
+# ------------------------------------------------------------------------------------------ SB3 checkpoints
+
+
+def test_sb3_checkpoint_is_checked_before_sac_load_unpickles_it(tmp_path: Path, sac_zip: bytes) -> None:
+    """A resumed SB3 build loads ``_work/ckpt-*/`` with SB3, which unpickles: a truncated file or a planted
+    payload makes the builder start over with a warning instead of loading it (and the payload never runs)."""
+    import hashlib
+
+    import torch
+    from stable_baselines3 import SAC
+
+    from fsbench.builder import _checkpoint_problem
+    from fsbench.envs import make_env
+
+    torch.set_num_threads(1)
+    ckpt = tmp_path / "ckpt-10"
+    ckpt.mkdir()
+    model = SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=20, learning_starts=5)
+    model.learn(10)
+    model.save(ckpt / "model.zip")
+    model.save_replay_buffer(ckpt / "replay_buffer.pkl")
+    state = {"dir": ckpt.name, "sha256": {n: hashlib.sha256((ckpt / n).read_bytes()).hexdigest()
+                                          for n in ("model.zip", "replay_buffer.pkl")}}
+    assert _checkpoint_problem(ckpt, state) is None
+    assert _checkpoint_problem(ckpt, {"dir": ckpt.name}) is None  # an older fsbench's checkpoint: scanned only
+
+    buffer = (ckpt / "replay_buffer.pkl").read_bytes()
+    (ckpt / "replay_buffer.pkl").write_bytes(buffer[: len(buffer) // 2])
+    assert "does not match the sha256" in str(_checkpoint_problem(ckpt, state))
+    (ckpt / "replay_buffer.pkl").write_bytes(buffer)
+
+    marker = tmp_path / "marker"
+    (ckpt / "model.zip").write_bytes(with_data((ckpt / "model.zip").read_bytes(), observation_space=serialized(marker)))
+    problem = _checkpoint_problem(ckpt, {"dir": ckpt.name})
+    assert problem is not None and "builtins.exec" in problem
+    assert not marker.exists()

@@ -24,9 +24,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from cli_helpers import cli
+from cli_helpers import cli, plugins_on_path
 
-from fsbench import registry
 from fsbench.builder import checkpoint_steps, read_progress
 from fsbench.results import CellKey, ResultsStore
 from fsbench.runner import RunConfig, run
@@ -46,15 +45,8 @@ DIED_EXIT_3 = "worker process died (exit code 3) while running this task"
 
 @pytest.fixture(scope="module", autouse=True)
 def _plugins_on_path() -> Iterator[None]:
-    """The test plugins on ``sys.path`` for this module (spawned workers inherit it), undone afterwards."""
-    with pytest.MonkeyPatch.context() as mp:
-        for d in PLUGIN_DIRS:
-            mp.syspath_prepend(str(PLUGINS / d))
-        registry.refresh()
+    with plugins_on_path(PLUGIN_DIRS, PLUGIN_PACKAGES):
         yield
-    for mod in [m for m in sys.modules if m.split(".")[0] in PLUGIN_PACKAGES]:
-        del sys.modules[mod]
-    registry.refresh()
 
 
 def run_args(root: Path, results: Path, methods: str, variants: tuple[str, ...] = (MASS,),

@@ -15,7 +15,6 @@ import os
 import pickle
 import shutil
 import subprocess
-import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from cli_helpers import cli
+from cli_helpers import cli, plugins_on_path
 
 from fsbench import pretrain_cache, registry
 from fsbench.method import ConfigRangeError, check_config, method_config, ranged
@@ -40,14 +39,8 @@ VARIANT = "massinc-200-torsogeom"
 
 @pytest.fixture(scope="module", autouse=True)
 def _plugins_on_path() -> Iterator[None]:
-    with pytest.MonkeyPatch.context() as mp:
-        for d in PLUGIN_DIRS:
-            mp.syspath_prepend(str(PLUGINS / d))
-        registry.refresh()
+    with plugins_on_path(PLUGIN_DIRS, PLUGIN_PACKAGES):
         yield
-    for mod in [m for m in sys.modules if m.split(".")[0] in PLUGIN_PACKAGES]:
-        del sys.modules[mod]
-    registry.refresh()
 
 
 @pytest.fixture

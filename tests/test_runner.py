@@ -27,9 +27,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-from cli_helpers import cli
+from cli_helpers import cli, plugins_on_path
 
-from fsbench import registry
 from fsbench.errors import DataError
 from fsbench.leaderboard import format_entry
 from fsbench.results import CellKey, ResultsStore
@@ -53,15 +52,8 @@ CLI = "from fsbench.cli import main; main()"
 
 @pytest.fixture(scope="module", autouse=True)
 def _plugins_on_path() -> Iterator[None]:
-    """The test plugins on ``sys.path`` for this module (spawned workers inherit it), undone afterwards."""
-    with pytest.MonkeyPatch.context() as mp:
-        for d in PLUGIN_DIRS:
-            mp.syspath_prepend(str(PLUGINS / d))
-        registry.refresh()
+    with plugins_on_path(PLUGIN_DIRS, PLUGIN_PACKAGES):
         yield
-    for mod in [m for m in sys.modules if m.split(".")[0] in PLUGIN_PACKAGES]:
-        del sys.modules[mod]
-    registry.refresh()
 
 
 def grid(methods: tuple[str, ...], variants: tuple[str, ...], shots: tuple[int, ...], seeds: int) -> set[CellKey]:

@@ -25,6 +25,22 @@ def _distinct(values: Sequence[str | None]) -> list[str]:
     return list(seen)
 
 
+def select_methods(cells: list[CellResult], rows: list[dict], methods: Sequence[str], results: Path,
+                   purpose: str) -> tuple[list[CellResult], list[dict]]:
+    """The cells and export rows of ``methods`` (all when empty); an unknown method is a one-line error,
+    and so is a selection without one finished cell (``purpose``: what the cells are for)."""
+    if methods:
+        known = sorted({c.key.method for c in cells})
+        missing = [m for m in methods if m not in known]
+        if missing:
+            raise UnknownNameError("method in the results", missing[0], known)
+        cells = [c for c in cells if c.key.method in methods]
+        rows = [r for r in rows if r["method"] in methods]
+    if not any(c.status == "ok" for c in cells):
+        raise DataError(f"no finished (status ok) cells to {purpose}", results)
+    return cells, rows
+
+
 def header_lines(
     runs: Sequence[RunRecord], cells: Sequence[CellResult], results: Path, rendered_by: str = "fsbench leaderboard"
 ) -> list[str]:
@@ -79,15 +95,7 @@ def leaderboard(results: Path, fmt: str, methods: tuple[str, ...], write_dir: Pa
         cells = store.cells()
         runs = store.runs()
         rows = store.export_rows() if write_dir is not None else []
-    if methods:
-        known = sorted({c.key.method for c in cells})
-        missing = [m for m in methods if m not in known]
-        if missing:
-            raise UnknownNameError("method in the results", missing[0], known)
-        cells = [c for c in cells if c.key.method in methods]
-        rows = [r for r in rows if r["method"] in methods]
-    if not any(c.status == "ok" for c in cells):
-        raise DataError("no finished (status ok) cells to rank", results)
+    cells, rows = select_methods(cells, rows, methods, results, "rank")
     args = ["fsbench leaderboard", f"--results {results}", *(f"--method {m}" for m in methods)]
     if write_dir is not None:
         rendered_by = " ".join([*args, f"--write {write_dir}"])

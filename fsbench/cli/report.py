@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from fsbench.errors import DataError, UnknownNameError
+from fsbench.errors import DataError
 
 
 @click.command("report")
@@ -20,7 +20,7 @@ from fsbench.errors import DataError, UnknownNameError
 def report(results: Path, out_dir: Path, methods: tuple[str, ...], reps: int | None, seed: int | None,
            no_figures: bool) -> None:
     """Write the report of RESULTS (a results store or a cells.json) into --out."""
-    from fsbench.cli.leaderboard import header_lines
+    from fsbench.cli.leaderboard import header_lines, select_methods
     from fsbench.report import export_rows_of, load_results, write_report
     from fsbench.results import ResultsStore
 
@@ -33,15 +33,7 @@ def report(results: Path, out_dir: Path, methods: tuple[str, ...], reps: int | N
             rows = store.export_rows()
     else:
         rows = export_rows_of(cells, runs)
-    if methods:
-        known = sorted({c.key.method for c in cells})
-        missing = [m for m in methods if m not in known]
-        if missing:
-            raise UnknownNameError("method in the results", missing[0], known)
-        cells = [c for c in cells if c.key.method in methods]
-        rows = [r for r in rows if r["method"] in methods]
-    if not any(c.status == "ok" for c in cells):
-        raise DataError("no finished (status ok) cells to report on", results)
+    cells, rows = select_methods(cells, rows, methods, results, "report on")
     args = ["fsbench report", str(results), f"--out {out_dir}", *(f"--method {m}" for m in methods),
             *([f"--reps {reps}"] if reps else []), *([f"--seed {seed}"] if seed is not None else []),
             *(["--no-figures"] if no_figures else [])]
