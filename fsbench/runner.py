@@ -136,18 +136,21 @@ def _select_variants(suite: Suite, env: str, wanted: Sequence[str] | None) -> se
     return out
 
 
-def plan(suite: Suite, config: RunConfig, methods: dict[str, tuple[type, str]]) -> list[PretrainJob]:
-    """The pretraining jobs of the grid, each with the variants evaluated from it."""
+def plan(suite: Suite, config: RunConfig, methods: dict[str, tuple[type | bool, str]]) -> list[PretrainJob]:
+    """The pretraining jobs of the grid, each with the variants evaluated from it. ``methods`` maps a name
+    to ``(its class, or just its uses_folds flag, config hash)``: the runner's driver passes the flag
+    (:func:`describe_method` computes it in a worker), so it never imports plugin code itself."""
     envs = config.envs or suite.envs
     for env in envs:
         if env not in suite.envs:
             raise UnknownNameError(f"env of suite {suite.name}", env, suite.envs)
     jobs: list[PretrainJob] = []
     for name, (cls, config_hash) in methods.items():
+        uses_folds = cls if isinstance(cls, bool) else bool(getattr(cls, "uses_folds", False))
         for env in envs:
             selected = _select_variants(suite, env, config.variants)
             for seed in range(config.seeds):
-                if getattr(cls, "uses_folds", False):
+                if uses_folds:
                     for fold in folds(suite, env):
                         test = tuple(v.key for v in fold.test if v.key in selected)
                         if test:
@@ -441,6 +444,39 @@ class _RunState:
         self._stack.close()
 
 
+@dataclass(frozen=True)
+class MethodDescription:
+    """What the driver needs of a method, computed in a worker by :func:`describe_method`."""
+
+    name: str
+    config: dict[str, Any]
+    """The resolved config (defaults plus overrides), as :func:`fsbench.method.config_dict` writes it."""
+    config_hash: str
+    uses_folds: bool
+    error: str | None = None
+    """The one-line error (unknown config key, value out of range, plugin that fails to import), if any."""
+
+
+def describe_method(name: str, overrides: dict[str, str], policy: Policy | None) -> MethodDescription:
+    """Build method ``name`` with ``overrides`` in a worker and describe it (a worker task).
+
+    The driver of :func:`run` needs a method's config, config hash and ``uses_folds`` before it plans;
+    getting them means importing the plugin's module and calling its constructor, i.e. running plugin
+    code, so that happens here, under the integrity ``policy``, and the driver only reads entry-point
+    metadata. Bad input comes back as ``error`` so the driver raises it as the same one-line error.
+    """
+    from fsbench.method import config_dict
+    from fsbench.registry import instantiate
+
+    worker_torch_settings()
+    try:
+        with enforcing(policy), plugin_code():
+            inst, cfg, chash = instantiate(name, overrides)
+    except FsbenchError as exc:
+        return MethodDescription(name, {}, "", False, str(exc))
+    return MethodDescription(name, config_dict(cfg), chash, bool(getattr(type(inst), "uses_folds", False)))
+
+
 def in_worker(fn: Any, policy: Policy | None, *args: Any) -> Any:
     """Run the task ``fn(*args)`` (:func:`pretrain_task` or :func:`evaluate_task`, whose first argument is
     the job) as the runner's workers do: :func:`worker_torch_settings`, and the integrity ``policy``
@@ -483,7 +519,7 @@ def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
 
 
 def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
-    from fsbench.registry import get_method, instantiate
+    from fsbench.registry import MethodConfigError, get_method
     from fsbench.results import CellKey, CellResult, ResultsStore, RunRecord
 
     t_start = time.time()
@@ -495,13 +531,22 @@ def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
                            "trajectories per variant and at least one must remain for the query")
     if not config.methods:
         raise FsbenchError(no_methods_message())
-    methods: dict[str, tuple[type, str]] = {}
-    configs: dict[str, Any] = {}
-    for name in config.methods:
-        entry = get_method(name)
-        inst, cfg, chash = instantiate(name, config.method_config.get(name))
-        methods[name] = (type(inst), chash)
-        configs[name] = (entry, cfg)
+    # Plugin code never runs here: the entry points are read from metadata (an unknown name fails
+    # now), and each method is built and described in a worker (its import, constructor, config checks).
+    entries = {name: get_method(name) for name in config.methods}
+    home = data_home()
+    describe_policy = policy_for(deny=[home / "suites", home / "pretrained", *store.read_roots],
+                                 deny_files=[config.results])
+    described, failed = state.map(describe_method, [(name, dict(config.method_config.get(name) or {}), describe_policy)
+                                                    for name in config.methods])
+    if failed:
+        i, error = next(iter(failed.items()))
+        raise FsbenchError(f"method {config.methods[i]!r} could not be built in a worker: {error}")
+    for d in described:
+        if d.error is not None:
+            raise MethodConfigError(d.error)
+    methods: dict[str, tuple[type | bool, str]] = {d.name: (d.uses_folds, d.config_hash) for d in described}
+    configs: dict[str, Any] = {d.name: (entries[d.name], d.config) for d in described}
     jobs = plan(suite, config, methods)
     needed = {Unit(j.env, None) for j in jobs}
     needed |= {suite.unit(k) for j in jobs for k in (*j.variants, *j.train_variants)}
@@ -514,12 +559,11 @@ def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
     results = ResultsStore(config.results)
     run_ids = {}
     from fsbench.builder import package_versions
-    from fsbench.method import config_dict
 
     for name, (entry, cfg) in configs.items():
         run_ids[name] = results.start_run(RunRecord(
             run_id="", fsbench_version=__version__, git_commit=git_commit(), method=name,
-            method_config=config_dict(cfg), config_hash=methods[name][1], suite=suite.name,
+            method_config=cfg, config_hash=methods[name][1], suite=suite.name,
             manifest_hash=dataset_hash, package_versions={
                 **package_versions(), "python": platform.python_version(),
                 f"plugin:{name}": f"{entry.distribution} {entry.version}"},

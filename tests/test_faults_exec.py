@@ -223,14 +223,22 @@ def test_crashing_and_hanging_methods_fail_only_their_own_cells(built_tiny: Any,
 
 def test_one_worker_survives_a_crash_a_segfault_and_a_hung_pretraining(built_tiny: Any, tmp_path: Path) -> None:
     """With ``--workers 1`` plugin code still runs in a worker: the run outlives ``os._exit(3)`` (it used
-    to die with exit status 3 and no message), a SIGSEGV and a pretraining that hangs."""
+    to die with exit status 3 and no message), a SIGSEGV and a pretraining that hangs; and no plugin
+    code (``h-where``'s module import and constructor) ever runs in the driver process."""
     results = tmp_path / "one.sqlite"
-    args = run_args(built_tiny.root, results, "h-exit,h-segv,h-sleep-pretrain,finetune", (MASS,), (0, 1), 1,
+    where = tmp_path / "where.log"
+    args = run_args(built_tiny.root, results, "h-exit,h-segv,h-sleep-pretrain,h-where,finetune", (MASS,), (0, 1), 1,
                     "--timeout", "10")
-    proc = subprocess.run([sys.executable, "-c", CLI, *args], cwd=tmp_path, env=subprocess_env(tmp_path),
-                          capture_output=True, text=True, timeout=300, check=False)
+    with subprocess.Popen([sys.executable, "-c", CLI, *args], cwd=tmp_path, text=True,
+                          env=subprocess_env(tmp_path, FSBENCH_WHERE_LOG=str(where)),
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE) as driver:
+        out, err = driver.communicate(timeout=300)
+    proc = subprocess.CompletedProcess(driver.args, driver.returncode, out, err)
     assert proc.returncode == 1, proc.stderr[-3000:]
-    assert "2 cells ok, 6 failed, 0 already done" in proc.stdout
+    assert "4 cells ok, 6 failed, 0 already done" in proc.stdout
+    ran = [line.split() for line in where.read_text().splitlines()]
+    assert {what for what, _ in ran} == {"import", "init"}
+    assert str(driver.pid) not in {pid for _, pid in ran}, "plugin code ran in the driver process"
     segv = "worker process died (killed by signal 11 (SIGSEGV)) while running this task"
     hung = "pretrain failed: timed out after 10 s (its worker process was killed)"
     for shots in (0, 1):

@@ -11,6 +11,8 @@ Each predicts zeros unless it is the one misbehaving; none imports fsbench.
   ``swallow`` (catch the refusal and carry on, as a sly method would). ``h-snoop-sly`` reads the
   query in ``predict`` and swallows the refusal; ``h-snoop-results`` reads the results store in
   ``pretrain``. Each records what it could read in ``$FSBENCH_SNOOP_LOG`` (one line per attempt).
+- ``h-where``: appends the pid of every process that imports this module or builds the method to
+  ``$FSBENCH_WHERE_LOG`` (a test checks the driver of ``fsbench run`` is never one of them).
 """
 
 from __future__ import annotations
@@ -22,6 +24,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+
+def _note_pid(what: str) -> None:
+    log = os.environ.get("FSBENCH_WHERE_LOG")
+    if log:
+        with open(log, "a") as f:
+            f.write(f"{what} {os.getpid()}\n")
+
+
+_note_pid("import")
 
 
 class _Zeros:
@@ -142,3 +154,11 @@ class ResultsSnoop(Snoop):
         where: str = "pretrain"
         target: str = "results"
         swallow: bool = False
+
+
+class Where(_Zeros):
+    """Records which processes build it (and import its module)."""
+
+    def __init__(self, config: Any) -> None:
+        super().__init__(config)
+        _note_pid("init")
