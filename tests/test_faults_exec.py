@@ -184,11 +184,17 @@ def test_ctrl_c_stops_the_pool_at_once(tmp_path: Path) -> None:
             time.sleep(0.05)
         os.kill(os.getpid(), signal.SIGINT)
 
-    threading.Thread(target=interrupt_when_both_run, daemon=True).start()
-    t0 = time.monotonic()
-    with pytest.raises(Interrupted) as info:
-        run_local(_task, [("sleep", str(p)) for p in pids], workers=2)
-    stopped = time.monotonic()
+    # Python's own Ctrl-C handler, even where this process inherited SIGINT ignored (a shell starts
+    # background jobs that way, and Python then leaves it ignored).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        threading.Thread(target=interrupt_when_both_run, daemon=True).start()
+        t0 = time.monotonic()
+        with pytest.raises(Interrupted) as info:
+            run_local(_task, [("sleep", str(p)) for p in pids], workers=2)
+        stopped = time.monotonic()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert (info.value.signal, info.value.running, info.value.queued) == ("SIGINT", [0, 1], [2, 3])
     assert stopped - t0 < 120
     for pid in (int(p.read_text()) for p in pids[:2]):
