@@ -231,6 +231,21 @@ class _Worker:
         self.kill()
 
 
+def _kill_stray_workers() -> None:
+    """Kill every worker process this process started that no pool holds any more.
+
+    A signal can land between a worker's spawn and its registration in a pool (inside ``_Worker``'s
+    constructor, or before the task is recorded): that worker is in neither the busy nor the idle
+    list, and multiprocessing's exit handler would then wait forever for it (it waits on its pipe for
+    a task), so the stopped driver would hang after printing its summary."""
+    import multiprocessing as mp
+
+    for proc in mp.active_children():
+        if proc.name == "fsbench-worker":
+            proc.kill()
+            proc.join(timeout=5)
+
+
 class LocalPool:
     """Spawned worker processes that run tasks one at a time each (see the module docstring).
 
@@ -309,6 +324,7 @@ class LocalPool:
                 worker.kill()
             busy.clear()
             self._idle.clear()
+            _kill_stray_workers()
             stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
             stopped.running, stopped.queued = running, list(queue)
             if stopped is exc:
