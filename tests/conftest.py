@@ -72,3 +72,19 @@ def built_tiny(tmp_path_factory: pytest.TempPathFactory, _fsbench_home) -> Built
     report = build(get_suite("tiny"), backend="local", workers=2, root=root, progress=False)
     assert not report.failed, report.failed
     return BuiltTiny(root, report)
+
+
+@pytest.fixture(scope="module")
+def sac_zip(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """An untrained SB3 SAC of Hopper, saved by SB3 (its data JSON has the usual :serialized: entries), for
+    the tests of reading release zips (tests/test_imujoco_format.py, tests/test_faults_data.py)."""
+    import torch
+    from stable_baselines3 import SAC
+
+    from fsbench.envs import make_env
+
+    torch.set_num_threads(1)
+    model = SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=100, learning_starts=0)
+    path = tmp_path_factory.mktemp("sac") / "model.zip"
+    model.save(path)
+    return path.read_bytes()

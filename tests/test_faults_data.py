@@ -67,21 +67,6 @@ def _within(seconds: float, fn: Callable[[], Any]) -> Any:
 # ------------------------------------------------------------------------------------------ release dirs
 
 
-@pytest.fixture(scope="module")
-def sac_zip(tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    """An untrained SB3 SAC of Hopper, saved by SB3 (its data JSON has the usual :serialized: entries)."""
-    import torch
-    from stable_baselines3 import SAC
-
-    from fsbench.envs import make_env
-
-    torch.set_num_threads(1)
-    model = SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=100, learning_starts=0)
-    path = tmp_path_factory.mktemp("sac") / "model.zip"
-    model.save(path)
-    return path.read_bytes()
-
-
 def release(root: Path, zip_bytes: bytes | None = None, data: np.ndarray | None = None) -> Path:
     """A release directory holding one Hopper base unit (2 trajectories of STEPS steps) and its zip."""
     (root / "dataset").mkdir(parents=True)

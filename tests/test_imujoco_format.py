@@ -35,21 +35,6 @@ BASE = Unit("Hopper", None)
 TARGET = Unit("Hopper", parse_variant("Hopper/massinc-200-torsogeom"))
 
 
-@pytest.fixture(scope="module")
-def sac_zip(tmp_path_factory: pytest.TempPathFactory) -> bytes:
-    """An untrained SB3 SAC model of Hopper, saved as SB3 does (the zip format is what matters)."""
-    import torch
-    from stable_baselines3 import SAC
-
-    from fsbench.envs import make_env
-
-    torch.set_num_threads(1)
-    model = SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=100, learning_starts=0)
-    path = tmp_path_factory.mktemp("sac") / "model.zip"
-    model.save(path)
-    return path.read_bytes()
-
-
 def random_trajectories(seed: int, obs_dim: int = 11, act_dim: int = 3) -> Trajectories:
     r = np.random.default_rng(seed)
     shape = (N, T)
