@@ -149,8 +149,9 @@ policy files are stored; ``ckpt-`` so :func:`build_unit`'s end-of-build cleanup 
 
 
 def _train_sac(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any], device: str = "cpu") -> Any:
-    """The unit's trained SAC as a real SB3 ``SAC`` object, from the trainer ``suite.sac.trainer`` names."""
-    if suite.sac.trainer == "batched":
+    """The unit's trained SAC as a real SB3 ``SAC`` object, from the trainer the suite names for it
+    (:meth:`fsbench.suite.SACConfig.trainer_for`)."""
+    if suite.sac.trainer_for(unit) == "batched":
         return _batched_model(suite, unit, store, manifest, device)
     return _train_sb3(suite, unit, store, manifest)
 
@@ -437,7 +438,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None, shipped_
                      "unit_config_hash": suite.unit_config_hash(unit), "unit_config": suite.unit_config(unit), "sac_config": {
                          "algorithm": "stable_baselines3.SAC", "policy": "MlpPolicy",
                          "total_timesteps": suite.sac.steps_for(unit.env), "kwargs": suite.sac.kwargs,
-                         "trainer": suite.sac.trainer}})
+                         "trainer": suite.sac.trainer_for(unit)}})
     manifest.setdefault("versions", package_versions())
 
     if unit.variant is not None and not _intact(store, unit, manifest, VARIANT_XML):
@@ -600,8 +601,9 @@ def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str |
           units: list[Unit] | None = None, shipped_root: str | Path | None = None, device: str = "cpu") -> BuildReport:
     """Build every missing artifact of ``suite`` (or of ``--only`` / ``units``); finished ones are reused.
 
-    With ``[sac] trainer = "batched"`` the missing policies of each env are first trained together, one
-    task per env (on ``device``), then every unit's remaining stages run as usual."""
+    The missing policies the batched trainer builds (``[sac] trainer`` or ``training_trainer =
+    "batched"``) are first trained together, one task per env (on ``device``), then every unit's
+    remaining stages run as usual."""
     store = Store(suite, root, shipped_root)
     units = units if units is not None else suite.select(only)
     todo = [u for u in units if not unit_complete(store, u)]
@@ -626,8 +628,9 @@ def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str |
 
         try:
             with executor(backend, min(workers, len(todo)), address) as map_units:
-                if suite.sac.trainer == "batched":  # a failed group's units retrain alone below and report
-                    _train_batched_groups(store, todo, map_units, root_arg, shipped_arg, device, progress)
+                batched = [u for u in todo if suite.sac.trainer_for(u) == "batched"]
+                if batched:  # a failed group's units retrain alone below and report
+                    _train_batched_groups(store, batched, map_units, root_arg, shipped_arg, device, progress)
                 map_units(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo],
                           _poller(store, todo, progress), on_done)
         except KeyboardInterrupt as exc:

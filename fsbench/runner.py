@@ -158,7 +158,11 @@ def _select_variants(suite: Suite, env: str, wanted: Sequence[str] | None) -> se
         return keys
     out = set()
     every = {v.key for v in suite.variants} | {v.id for v in suite.variants}
+    training = {v.key for v in suite.training_variants} | {v.id for v in suite.training_variants}
     for w in wanted:
+        if w in training and w not in every:
+            raise FsbenchError(f"{w} is a training-only variant of suite {suite.name}: it is never evaluated (methods "
+                               "that use folds train on it in the folds of the other categories)")
         if w not in every:
             raise UnknownNameError(f"variant of suite {suite.name}", w, [v.key for v in suite.variants],
                                    f"fsbench data status --suite {suite.name}")

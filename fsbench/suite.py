@@ -18,6 +18,15 @@ gate, the pytest plugin and :mod:`fsbench.loading`): a name is, in this order,
 are applied to. ``"v5"`` is Gymnasium's v5 XML (what ``mini`` and ``tiny`` are built on); ``"v3"`` is
 the v3-era XML the paper's release was generated with (Hopper and HalfCheetah are the same file;
 Walker2d's right foot has friction 0.9 instead of 1.9). See README, "Base models: v3 and v5".
+
+**Training-only variants** (``training_variants = [...]``): targets that only the methods which learn
+from other variants (``uses_folds``: Meta-Learning, Multi-Task) see, in the folds of the other
+categories. They are never evaluated and never a query, so the evaluation variants, their cells and the
+main job (Fine-Tuning, which reads no fold) stay what they were; they exist so a leave-one-category-out
+fold trains on more than the one variant per category that ``mini`` evaluates (the paper's folds train
+on ~100). A training-only variant's unit is built, shipped and checked like any other; its role is
+:attr:`Unit.role` ``"training"``. ``[sac] training_trainer`` may train them with another SAC trainer
+than the evaluation targets (``mini``: the batched trainer, so the round-1 SB3 units stay valid).
 """
 
 from __future__ import annotations
@@ -54,11 +63,20 @@ class SACConfig:
     """``"sb3"``: one SB3 ``SAC.learn`` per unit. ``"batched"``: :mod:`fsbench.sac`, the same algorithm with
     the units of one env trained together as the agents of one process (see README, "Batched SAC").
     The default stays SB3 itself: the batched trainer is faster only when several units share a task."""
+    training_trainer: str | None = None
+    """The trainer of the training-only variants' targets (``None``: :attr:`trainer`)."""
 
     def __post_init__(self) -> None:
-        if self.trainer not in SAC_TRAINERS:
-            raise FsbenchError(f"[sac] trainer = {self.trainer!r} is not a SAC trainer: choose one of "
-                               f"{', '.join(repr(t) for t in SAC_TRAINERS)}")
+        for name, value in (("trainer", self.trainer), ("training_trainer", self.training_trainer)):
+            if value is not None and value not in SAC_TRAINERS:
+                raise FsbenchError(f"[sac] {name} = {value!r} is not a SAC trainer: choose one of "
+                                   f"{', '.join(repr(t) for t in SAC_TRAINERS)}")
+
+    def trainer_for(self, unit: Unit) -> str:
+        """The SAC trainer that builds ``unit`` (``"sb3"`` or ``"batched"``)."""
+        if unit.role == "training" and self.training_trainer is not None:
+            return self.training_trainer
+        return self.trainer
 
     def steps_for(self, env: str) -> int:
         """The training budget of a policy of ``env``."""
@@ -97,6 +115,14 @@ class Unit:
     models: str = "v5"
     """The base models of the suite (``"v5"`` or ``"v3"``): which base env a base unit is trained in. A
     variant carries its own (:attr:`VariantSpec.models`)."""
+    training_only: bool = False
+    """A training-only variant's target (see the module docstring): in folds, never evaluated."""
+
+    @property
+    def role(self) -> str:
+        """``"base"`` (the env's base policy, what Fine-Tuning pretrains on), ``"evaluation"`` (a variant
+        whose tasks are evaluated) or ``"training"`` (a training-only variant)."""
+        return "base" if self.variant is None else "training" if self.training_only else "evaluation"
 
     @property
     def key(self) -> str:
@@ -119,6 +145,7 @@ class Suite:
     description: str
     envs: tuple[str, ...]
     variants: tuple[VariantSpec, ...]
+    """The evaluation variants: every one is evaluated, in the fold of its own category."""
     seed: int
     sac: SACConfig
     rollouts: RolloutConfig
@@ -127,16 +154,25 @@ class Suite:
     """Whether the suite's policies are committed inside the package (``fsbench/shipped/<name>``)."""
     base_models: str = "v5"
     """The Gymnasium models the variants are applied to (see the module docstring)."""
+    training_variants: tuple[VariantSpec, ...] = ()
+    """Training-only variants (see the module docstring): in the training side of folds, never evaluated."""
 
     def variants_of(self, env: str) -> list[VariantSpec]:
+        """The evaluation variants of ``env``."""
         return [v for v in self.variants if v.env == env]
 
+    def training_variants_of(self, env: str) -> list[VariantSpec]:
+        """The training-only variants of ``env``."""
+        return [v for v in self.training_variants if v.env == env]
+
     def units(self) -> list[Unit]:
-        """Every policy the suite holds: per env the base policy, then the variants' targets."""
+        """Every policy the suite holds: per env the base policy, the evaluation variants' targets, then
+        the training-only variants' targets."""
         out: list[Unit] = []
         for env in self.envs:
             out.append(Unit(env, None, self.base_models))
             out.extend(Unit(env, v, self.base_models) for v in self.variants_of(env))
+            out.extend(Unit(env, v, self.base_models, training_only=True) for v in self.training_variants_of(env))
         return out
 
     def unit(self, key: str) -> Unit:
@@ -160,8 +196,15 @@ class Suite:
         d = asdict(self)
         d["variants"] = [v.key for v in self.variants]
         d["envs"] = list(self.envs)
-        if self.base_models == "v5":  # the default is left out, so the hashes of existing suites stay what they were
+        # defaults are left out, so the hashes of suites that predate a field stay what they were
+        if self.base_models == "v5":
             del d["base_models"]
+        if self.training_variants:
+            d["training_variants"] = [v.key for v in self.training_variants]
+        else:
+            del d["training_variants"]
+        if d["sac"]["training_trainer"] is None:
+            del d["sac"]["training_trainer"]
         return d
 
     def config_hash(self) -> str:
@@ -175,7 +218,7 @@ class Suite:
                 "sac": {"total_timesteps": self.sac.steps_for(unit.env), "checkpoint_every": self.sac.checkpoint_every,
                         "kwargs": self.sac.kwargs,
                         # only a non-default trainer is recorded, so units built before the field existed stay valid
-                        **({} if self.sac.trainer == "sb3" else {"trainer": self.sac.trainer})},
+                        **({} if self.sac.trainer_for(unit) == "sb3" else {"trainer": self.sac.trainer_for(unit)})},
                 "rollouts": asdict(self.rollouts), "evaluation": asdict(self.evaluation),
                 **({} if self.base_models == "v5" else {"base_models": self.base_models})}
 
@@ -200,10 +243,19 @@ def _from_toml(data: dict[str, Any]) -> Suite:
         raise FsbenchError(f"suite {data['name']}: base_models = {models!r}: choose one of "
                            f"{', '.join(repr(m) for m in BASE_MODELS)}")
     variants = tuple(replace(v, models=models) for v in variants)
+    training = tuple(replace(parse_variant(v), models=models) for v in data.get("training_variants", []))
+    for v in training:
+        if v.env not in envs:
+            raise FsbenchError(f"suite {data['name']}: training variant {v.key} is not of one of its envs {envs}")
+    both = {v.key for v in variants} & {v.key for v in training}
+    if both:
+        raise FsbenchError(f"suite {data['name']}: {', '.join(sorted(both))} cannot be both an evaluation and a "
+                           "training-only variant")
     return Suite(
         name=data["name"], description=data.get("description", ""), envs=envs, variants=variants,
         seed=int(data.get("seed", 0)), sac=SACConfig(**data["sac"]), rollouts=RolloutConfig(**data["rollouts"]),
         evaluation=EvalConfig(**data["evaluation"]), ship=bool(data.get("ship", False)), base_models=models,
+        training_variants=training,
     )
 
 

@@ -13,7 +13,9 @@ NumPy stream, whose algorithms may change between releases), so every machine ge
 - **Folds**: per env, one fold per category the suite has (mass, joint, length, friction; HalfCheetah
   has no friction). A fold's held-out category is evaluated; methods that learn from other variants
   are pretrained on the other categories only. Every variant is evaluated exactly once per method and
-  seed, in the fold of its own category.
+  seed, in the fold of its own category. A suite's training-only variants
+  (:attr:`fsbench.suite.Suite.training_variants`) join the training side of the folds of the other
+  categories and are never evaluated: no task, no support, no query is ever drawn from them.
 
 ``fsbench/splits/<suite>.json`` commits the default splits (shots 0, 1, 10, 25, 50; seeds 0, 1, 2)
 with a hash; ``tests/test_tasks.py`` regenerates and compares them.
@@ -81,7 +83,8 @@ def task_seed(task: TaskKey) -> int:
 
 @dataclass(frozen=True)
 class Fold:
-    """Held-out ``category`` of ``env``: evaluated on ``test`` variants, pretrained on ``train`` ones."""
+    """Held-out ``category`` of ``env``: evaluated on ``test`` variants, pretrained on ``train`` ones
+    (the other categories' evaluation variants, then their training-only ones)."""
 
     env: str
     category: str
@@ -92,8 +95,9 @@ class Fold:
 def folds(suite: Suite, env: str) -> list[Fold]:
     """Leave-one-category-out folds of ``env`` in ``suite`` (one per category present)."""
     variants = suite.variants_of(env)
+    pool = variants + suite.training_variants_of(env)
     present = [c for c in CATEGORIES if any(v.category == c for v in variants)]
-    return [Fold(env, c, tuple(v for v in variants if v.category == c), tuple(v for v in variants if v.category != c))
+    return [Fold(env, c, tuple(v for v in variants if v.category == c), tuple(v for v in pool if v.category != c))
             for c in present]
 
 
@@ -105,6 +109,8 @@ def split_manifest(suite: Suite, shots: tuple[int, ...] = DEFAULT_SHOTS, seeds: 
     for env in suite.envs:
         body["folds"][env] = {f.category: {"test": [v.key for v in f.test], "train": [v.key for v in f.train]}
                               for f in folds(suite, env)}
+    if suite.training_variants:  # absent without them, so the manifests of suites without any keep their hash
+        body["training_only"] = [v.key for v in suite.training_variants]
     for v in suite.variants:
         body["supports"][v.key] = {str(seed): {str(k): support_indices(TaskKey(suite.name, v.key, k, seed), n)
                                                for k in shots if k < n}

@@ -216,7 +216,8 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
 
     return/1k and dist/1k are the evaluation's mean return and forward distance per block, scaled to
     1000 steps (the official protocol's block; tiny evaluates 50-step blocks). traj return is the mean
-    return of the stored trajectories (per trajectory; unknown for imported data). Status does not
+    return of the stored trajectories (per trajectory; unknown for imported data). A suite with
+    training-only variants gets a role column (base, evaluation, training). Status does not
     hash the files (``fsbench data verify`` does), so it stays quick on the full imujoco suite.
     """
     from tabulate import tabulate
@@ -225,11 +226,14 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
     store = open_store(suite, root)
     rows: list[list[str]] = []
     counts: dict[str, int] = {}
+    roles = bool(suite.training_variants)
     for unit in suite.units():
         state, row = unit_row(store, unit)
         counts[state] = counts.get(state, 0) + 1
-        rows.append(row)
+        rows.append([row[0], unit.role, *row[1:]] if roles else row)
     headers = ["unit", "state", "progress", "return/1k", "dist/1k", "traj return", "train time", "files"]
+    if roles:
+        headers.insert(1, "role")
     click.echo(tabulate(rows, headers=headers, tablefmt="simple", disable_numparse=True))
     order = ["built", "shipped", "imported", "in progress", "interrupted", "partial", "corrupt", "missing"]
     parts = [f"{counts[s]} {s}" for s in order if counts.get(s)]
@@ -237,7 +241,9 @@ def status_cmd(suite_name: str, root: Path | None) -> None:
     shipped = shipped_dir() / suite.name
     if shipped.is_dir():
         where += f"; shipped: {shipped}"
-    click.echo(f"{suite.name}: {len(rows)} units: {', '.join(parts)} ({where})")
+    n_train = len(suite.training_variants)
+    of_which = f" ({n_train} training-only)" if n_train else ""
+    click.echo(f"{suite.name}: {len(rows)} units{of_which}: {', '.join(parts)} ({where})")
     if counts.get("interrupted"):
         root_arg = f" --root {root}" if root is not None else ""
         click.echo(f"{counts['interrupted']} interrupted: their build process is gone. Resume with `fsbench data build "

@@ -1,0 +1,137 @@
+"""Training-only variants (issue #14): in the training side of folds, built like any unit, never evaluated."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from cli_helpers import cli, plugins_on_path
+
+from fsbench.builder import build
+from fsbench.cells import units_of
+from fsbench.errors import FsbenchError
+from fsbench.results import ResultsStore
+from fsbench.runner import RunConfig, plan, run
+from fsbench.store import Store
+from fsbench.suite import USER_SUITE_FILE, get_suite, load_suite_file
+from fsbench.tasks import folds, split_manifest
+
+PLUGINS = Path(__file__).parent / "plugins"
+
+SUITE_TOML = """
+name = "withtrain"
+envs = ["Hopper"]
+variants = ["Hopper/massinc-200-torsogeom", "Hopper/jointdec-50-thighjoint"]
+training_variants = ["Hopper/massdec-50-thighgeom", "Hopper/jointdec-25-legjoint"]
+[sac]
+total_timesteps = 200
+checkpoint_every = 100
+kwargs = { learning_starts = 50, batch_size = 32 }
+training_trainer = "batched"
+[rollouts]
+trajectories = 6
+steps = 10
+[evaluation]
+runs = 1
+steps = 10
+"""
+
+
+def _suite(tmp_path: Path, text: str = SUITE_TOML) -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    (tmp_path / USER_SUITE_FILE).write_text(text)
+    return tmp_path
+
+
+def test_roles_folds_and_split_manifest(tmp_path: Path) -> None:
+    suite = load_suite_file(_suite(tmp_path) / USER_SUITE_FILE)
+    roles = {u.key: u.role for u in suite.units()}
+    assert roles == {"Hopper/base": "base", "Hopper/massinc-200-torsogeom": "evaluation",
+                     "Hopper/jointdec-50-thighjoint": "evaluation", "Hopper/massdec-50-thighgeom": "training",
+                     "Hopper/jointdec-25-legjoint": "training"}
+    by_cat = {f.category: f for f in folds(suite, "Hopper")}
+    assert list(by_cat) == ["mass", "joint"]  # a category with only training-only variants is no fold
+    assert [v.key for v in by_cat["mass"].test] == ["Hopper/massinc-200-torsogeom"]
+    # the other category's evaluation and training-only variants; never the held-out category's training-only one
+    assert [v.key for v in by_cat["mass"].train] == ["Hopper/jointdec-50-thighjoint", "Hopper/jointdec-25-legjoint"]
+    assert [v.key for v in by_cat["joint"].train] == ["Hopper/massinc-200-torsogeom", "Hopper/massdec-50-thighgeom"]
+    m = split_manifest(suite)
+    assert m["training_only"] == ["Hopper/massdec-50-thighgeom", "Hopper/jointdec-25-legjoint"]
+    assert set(m["supports"]) == {v.key for v in suite.variants}  # no task is ever drawn from a training-only variant
+    # per-role trainer, recorded in the unit's config (the evaluation units' configs do not mention it)
+    train_unit, eval_unit = suite.unit("Hopper/massdec-50-thighgeom"), suite.unit("Hopper/massinc-200-torsogeom")
+    assert suite.sac.trainer_for(train_unit) == "batched" and suite.unit_config(train_unit)["sac"]["trainer"] == "batched"
+    assert suite.sac.trainer_for(eval_unit) == "sb3" and "trainer" not in suite.unit_config(eval_unit)["sac"]
+
+
+def test_training_variants_leave_existing_hashes_alone() -> None:
+    """A suite without training-only variants hashes as before the field existed (mini's units stay valid)."""
+    tiny = get_suite("tiny")
+    d = tiny.to_dict()
+    assert "training_variants" not in d and "training_trainer" not in d["sac"]
+    assert "training_only" not in split_manifest(tiny)
+
+
+def test_non_fold_methods_read_no_training_variant(tmp_path: Path) -> None:
+    suite = load_suite_file(_suite(tmp_path) / USER_SUITE_FILE)
+    cfg = RunConfig(methods=("a", "b"), suite="withtrain", shots=(0, 1), seeds=1)
+    no_folds = units_of(suite, plan(suite, cfg, {"a": (False, "h")}))
+    assert [u.key for u in no_folds] == ["Hopper/base", "Hopper/jointdec-50-thighjoint", "Hopper/massinc-200-torsogeom"]
+    with_folds = units_of(suite, plan(suite, cfg, {"b": (True, "h")}))
+    assert {u.role for u in with_folds} == {"base", "evaluation", "training"}
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    (SUITE_TOML.replace('"Hopper/jointdec-25-legjoint"]', '"Hopper/massinc-200-torsogeom"]'),
+     "cannot be both an evaluation and a training-only variant"),
+    (SUITE_TOML.replace('"Hopper/jointdec-25-legjoint"]', '"Walker2d/jointdec-25-legjoint"]'), "is not of one of its envs"),
+    (SUITE_TOML.replace('training_trainer = "batched"', 'training_trainer = "fast"'), "is not a SAC trainer"),
+])
+def test_bad_training_variants_are_refused(tmp_path: Path, text: str, match: str) -> None:
+    with pytest.raises(FsbenchError, match=match):
+        load_suite_file(_suite(tmp_path, text) / USER_SUITE_FILE)
+
+
+@pytest.fixture(scope="module")
+def _spy_plugin() -> Iterator[None]:
+    with plugins_on_path(("spy",), ("fsbench_spy_plugin",)):
+        yield
+
+
+def test_training_only_variants_are_pretrained_on_and_never_evaluated(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], _spy_plugin: None) -> None:
+    """A real run: the training-only units are built (by the batched trainer), handed to pretraining in
+    the other category's fold, and no cell, support or query comes from them."""
+    root = _suite(tmp_path / "store")
+    spy_dir = tmp_path / "spy"
+    monkeypatch.setenv("FSBENCH_SPY_DIR", str(spy_dir))
+    suite = get_suite("withtrain", root)
+    report = build(suite, root=root, workers=2, progress=False)
+    assert not report.failed and len(report.built) == 5
+    code, out, _ = cli(capsys, "data", "status", "--suite", "withtrain", "--root", str(root))
+    lines = out.splitlines()
+    assert code == 0 and lines[0].split()[:3] == ["unit", "role", "state"], out
+    assert next(x for x in lines if x.startswith("Hopper/jointdec-25-legjoint ")).split()[1:3] == ["training", "built"]
+    assert lines[-1].startswith("withtrain: 5 units (2 training-only): 5 built")
+    with pytest.raises(FsbenchError, match="training-only variant of suite withtrain"):
+        run(RunConfig(methods=("spy",), suite="withtrain", shots=(0,), seeds=1, variants=("massdec-50-thighgeom",),
+                      results=tmp_path / "r0.sqlite", store_root=str(root)), progress=False)
+    summary = run(RunConfig(methods=("spy",), suite="withtrain", shots=(0, 1), seeds=1, workers=1,
+                            results=tmp_path / "r.sqlite", store_root=str(root)), progress=False)
+    assert (summary["ok"], summary["error"]) == (4, 0)
+    with ResultsStore(tmp_path / "r.sqlite", create=False) as results:
+        assert {c.key.variant for c in results.cells()} == {"massinc-200-torsogeom", "jointdec-50-thighjoint"}
+    store = Store(suite, root)
+    built = store.manifest(suite.unit("Hopper/massdec-50-thighgeom"))
+    assert built is not None and built["sac_config"]["trainer"] == "batched"
+    pretrain = {r["fold"]: r for r in (json.loads(p.read_text()) for p in spy_dir.glob("pretrain-*.json"))}
+    assert [t["key"] for t in pretrain["mass"]["training"]] == ["Hopper/jointdec-50-thighjoint",
+                                                                "Hopper/jointdec-25-legjoint"]
+    assert [t["key"] for t in pretrain["joint"]["training"]] == ["Hopper/massinc-200-torsogeom",
+                                                                 "Hopper/massdec-50-thighgeom"]
+    training_only = {v.key for v in suite.training_variants}
+    train_obs = {h for r in pretrain.values() for t in r["training"] if t["key"] in training_only for h in t["obs_sha"]}
+    adapted = {h for p in spy_dir.glob("adapt-*.json") for h in json.loads(p.read_text())["obs_sha"]}
+    assert train_obs and not train_obs & adapted  # no support trajectory came from a training-only variant
