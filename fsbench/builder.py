@@ -264,7 +264,7 @@ def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
             m = None
         if (store.work_dir(u) / BATCHED_FINAL / "agent.json").exists():
             continue
-        if m and _intact(store, u, m, POLICY) and _intact(store, u, m, POLICY_SB3):
+        if m and policy_intact(store, u, m):
             continue
         groups.setdefault(u.env, []).append(u)
     return list(groups.values())
@@ -448,7 +448,7 @@ def build_unit(suite_name: str, unit_key: str, root: str | None = None, shipped_
         store.write_manifest(unit, manifest)
 
     model = None
-    if not (_intact(store, unit, manifest, POLICY) and _intact(store, unit, manifest, POLICY_SB3)):
+    if not policy_intact(store, unit, manifest):
         from fsbench.policy import from_sb3_actor, save_weights
 
         model = _train_sac(suite, unit, store, manifest)
@@ -517,6 +517,21 @@ def _intact(store: Store, unit: Unit, manifest: dict[str, Any], name: str) -> bo
         return entry is not None and path is not None and sha256_file(path) == entry["sha256"]
     except DataError:  # a FIFO, device or unreadable file in its place: not intact, so the build replaces it
         return False
+
+
+def sb3_zip_optional(suite: Suite, unit: Unit, manifest: dict[str, Any]) -> bool:
+    """Whether ``unit`` is complete without its SB3 zip: a training-only target whose manifest records
+    none (the shipped copy, :data:`fsbench.ship.SHIPPED_FILES_TRAINING`) in a suite with deterministic
+    rollouts, which are regenerated from the safetensors actor alone."""
+    return unit.role == "training" and suite.rollouts.deterministic and POLICY_SB3 not in manifest.get("files", {})
+
+
+def policy_intact(store: Store, unit: Unit, manifest: dict[str, Any]) -> bool:
+    """Whether the unit's trained policy is stored and intact (actor and SB3 zip; see :func:`sb3_zip_optional`),
+    so SAC is not run again."""
+    if not _intact(store, unit, manifest, POLICY):
+        return False
+    return sb3_zip_optional(store.suite, unit, manifest) or _intact(store, unit, manifest, POLICY_SB3)
 
 
 def policy_actor(store: Store, unit: Unit, suite: Suite, model: Any = None) -> Callable[[Any], Any]:
@@ -588,9 +603,10 @@ def unit_complete(store: Store, unit: Unit, verify: bool = True, skip: tuple[str
         m = store.manifest(unit)
     except DataError:
         return False
-    names = [n for n in [POLICY, POLICY_SB3, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML]) if n not in skip]
     if not (m and "evaluation" in m):
         return False
+    zip_ = [] if sb3_zip_optional(store.suite, unit, m) else [POLICY_SB3]
+    names = [n for n in [POLICY, *zip_, TRAJECTORIES] + ([] if unit.is_base else [VARIANT_XML]) if n not in skip]
     if verify:
         return all(_intact(store, unit, m, n) for n in names)
     return all(n in m.get("files", {}) and store.file_path(unit, n) is not None for n in names)

@@ -27,6 +27,11 @@ from fsbench.store import MANIFEST, POLICY, POLICY_SB3, VARIANT_XML, Store, atom
 from fsbench.suite import Suite
 
 SHIPPED_FILES = (POLICY, POLICY_SB3, VARIANT_XML)
+SHIPPED_FILES_TRAINING = (POLICY, VARIANT_XML)
+"""A training-only target (:attr:`fsbench.suite.Unit.role` ``"training"``) ships without its SB3 zip: only
+its rollouts are ever read (by fold methods), they are regenerated from the actor, and the zip (1.3 MB
+slimmed, mostly critics) would be most of the unit's size. Its manifest moves the zip's entry to
+``shipped.not_shipped``; ``fsbench data build`` in a home of one's own rebuilds it (SAC again) if needed."""
 SHIPPED_NOTE = ("trajectories.npz and final_obs.npz are not shipped: they are regenerated from policy.safetensors on "
                 "first use and checked against files['trajectories.npz'] and files['final_obs.npz']; policy_sb3.zip "
                 "has its Adam moments zeroed")
@@ -77,7 +82,13 @@ def ship(suite: Suite, store: Store | None = None, dest: Path | None = None) -> 
         manifest = json.loads(json.dumps(store.manifest(unit)))
         out = dest / unit.key
         total = 0
-        for name in SHIPPED_FILES:
+        names = SHIPPED_FILES
+        if unit.role == "training" and suite.rollouts.deterministic:
+            names = SHIPPED_FILES_TRAINING
+            if POLICY_SB3 in manifest["files"]:
+                manifest.setdefault("shipped", {})["not_shipped"] = {POLICY_SB3: manifest["files"].pop(POLICY_SB3)}
+            (out / POLICY_SB3).unlink(missing_ok=True)
+        for name in names:
             if name not in manifest["files"]:
                 continue
             data = store.verified_path(unit, name).read_bytes()

@@ -100,16 +100,24 @@ def _spy_plugin() -> Iterator[None]:
         yield
 
 
+@pytest.fixture(scope="module")
+def built_withtrain(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The user suite above, built (SB3 for base and evaluation targets, the batched trainer for the training-only ones)."""
+    root = _suite(tmp_path_factory.mktemp("withtrain") / "store")
+    report = build(get_suite("withtrain", root), root=root, workers=2, progress=False)
+    assert not report.failed and len(report.built) == 5
+    return root
+
+
 def test_training_only_variants_are_pretrained_on_and_never_evaluated(
-        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str], _spy_plugin: None) -> None:
+        built_withtrain: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str],
+        _spy_plugin: None) -> None:
     """A real run: the training-only units are built (by the batched trainer), handed to pretraining in
     the other category's fold, and no cell, support or query comes from them."""
-    root = _suite(tmp_path / "store")
+    root = built_withtrain
     spy_dir = tmp_path / "spy"
     monkeypatch.setenv("FSBENCH_SPY_DIR", str(spy_dir))
     suite = get_suite("withtrain", root)
-    report = build(suite, root=root, workers=2, progress=False)
-    assert not report.failed and len(report.built) == 5
     code, out, _ = cli(capsys, "data", "status", "--suite", "withtrain", "--root", str(root))
     lines = out.splitlines()
     assert code == 0 and lines[0].split()[:3] == ["unit", "role", "state"], out
@@ -135,3 +143,36 @@ def test_training_only_variants_are_pretrained_on_and_never_evaluated(
     train_obs = {h for r in pretrain.values() for t in r["training"] if t["key"] in training_only for h in t["obs_sha"]}
     adapted = {h for p in spy_dir.glob("adapt-*.json") for h in json.loads(p.read_text())["obs_sha"]}
     assert train_obs and not train_obs & adapted  # no support trajectory came from a training-only variant
+
+
+def test_shipped_training_units_need_no_sb3_zip(built_withtrain: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """Shipping leaves a training-only unit's SB3 zip out; a fresh home regenerates its rollouts from the
+    shipped actor (bit for bit) without running SAC again, and ``--role`` builds only such units."""
+    from fsbench.builder import unit_complete
+    from fsbench.ship import ship
+    from fsbench.store import POLICY, POLICY_SB3, TRAJECTORIES
+
+    suite = get_suite("withtrain", built_withtrain)
+    dest = tmp_path / "shipped"
+    shipped = ship(suite, Store(suite, built_withtrain), dest)
+    assert len(shipped) == 5
+    unit = suite.unit("Hopper/jointdec-25-legjoint")
+    assert not (dest / unit.key / POLICY_SB3).exists() and (dest / suite.unit("Hopper/base").key / POLICY_SB3).exists()
+    manifest = json.loads((dest / unit.key / "manifest.json").read_text())
+    assert POLICY_SB3 not in manifest["files"] and POLICY_SB3 in manifest["shipped"]["not_shipped"]
+    assert shipped[unit.key] < shipped["Hopper/massinc-200-torsogeom"] / 3  # the zip was most of it
+    fresh_root = _suite(tmp_path / "fresh")
+    fresh = Store(suite, fresh_root, dest)
+    assert not unit_complete(fresh, unit)  # its rollouts are not shipped
+    report = build(suite, root=fresh_root, shipped_root=dest, progress=False,
+                   units=[u for u in suite.units() if u.role == "training"])
+    assert not report.failed and sorted(report.built) == sorted(v.key for v in suite.training_variants)
+    m = fresh.manifest(unit)
+    assert unit_complete(fresh, unit) and m["rollouts"]["regenerated"]["matches_reference"] is True
+    assert m["files"][POLICY] == manifest["files"][POLICY] and POLICY_SB3 not in m["files"]
+    assert m["training"] == manifest["training"]  # the shipped training record: SAC did not run again
+    assert m["files"][TRAJECTORIES] == Store(suite, built_withtrain).manifest(unit)["files"][TRAJECTORIES]
+    code, out, _ = cli(capsys, "data", "build", "--suite", "withtrain", "--root", str(fresh_root), "--role", "base",
+                       "--only", "Hopper/jointdec-25-legjoint", "--no-progress")
+    assert code != 0 and "has no base unit in Hopper/jointdec-25-legjoint" in out + _

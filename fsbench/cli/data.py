@@ -163,11 +163,13 @@ def data() -> None:
               help="Units built in parallel (local processes, or CPUs of a local Ray).")
 @click.option("--only", metavar="ENV[/VARIANT]", default=None,
               help="Build only this env's units, or one unit (ENV/base for the base policy).")
+@click.option("--role", type=click.Choice(["base", "evaluation", "training"]), default=None,
+              help="Build only the units of this role (training: a suite's training-only variants).")
 @click.option("--address", metavar="ADDR", default=None, help="Ray cluster to join (e.g. auto); ray backend only.")
 @click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Draw progress bars (stderr).")
-def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, address: str | None, root: Path | None,
-              progress: bool) -> None:
+def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, role: str | None, address: str | None,
+              root: Path | None, progress: bool) -> None:
     """Build every missing artifact of a suite; finished units are skipped, killed ones resume."""
     from fsbench.builder import build
     from fsbench.imujoco_format import ImportedSuite
@@ -183,10 +185,13 @@ def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, add
     from fsbench.backends import stop_on_signals
     from fsbench.builder import BuildInterrupted
 
+    units = [u for u in suite.select(only) if role is None or u.role == role]
+    if not units:
+        raise FsbenchError(f"suite {suite.name} has no {role} unit{' in ' + only if only else ''}")
     try:
         with stop_on_signals():
-            report = build(suite, backend=backend, workers=workers, only=only, root=root, address=address,
-                           progress=progress)
+            report = build(suite, backend=backend, workers=workers, root=root, address=address,
+                           progress=progress, units=units)
     except BuildInterrupted as stop:  # what was kept, and how to go on
         steps = "; ".join(f"{k}: resumes from its checkpoint at {n} SAC steps" if n else f"{k}: no checkpoint yet, starts over"
                           for k, n in stop.in_progress.items())
