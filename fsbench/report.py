@@ -352,11 +352,13 @@ def render_report(boot: Bootstrap, estimates: Sequence[Estimate], claims: Sequen
     parts = ["# fsbench report", GENERATED_NOTE.replace("fsbench leaderboard", "fsbench report")]
     if header:
         parts.append("\n".join(f"- {line}" for line in header))
-    levels = {e.level for e in estimates}
+    # returns are one mean per cell (its reward blocks are not stored one by one): always seed-level
+    levels = {e.level for e in estimates if "return" not in e.metric and "reward" not in e.metric}
     resampling = ("Intervals: 95 % percentile bootstrap, variants fixed (strata), seeds resampled within each "
                   "variant and query trajectories within each drawn cell, paired across methods "
-                  f"({boot.reps} replicates, seed {boot.seed}; see `fsbench/stats.py`).")
-    if levels != {LEVEL_TRAJECTORIES}:
+                  f"({boot.reps} replicates, seed {boot.seed}; see `fsbench/stats.py`); returns, one mean per "
+                  "cell, are resampled at the seed level.")
+    if levels - {LEVEL_TRAJECTORIES}:
         resampling += (" Some or all cells have no per-trajectory losses (recorded before results schema 2 or "
                        "read from scores.json): their variants were resampled at the seed level only.")
     parts.append(resampling)

@@ -109,6 +109,8 @@ def test_report_files(report_dir: Path, store_path: Path) -> None:
     md = (report_dir / "report.md").read_text()
     assert "![loss_vs_shots](loss_vs_shots.png)" in md and "## The paper's findings, measured" in md
     assert "`ft_beats_scratch_high_shots`" in md and "`fsbench report " in md
+    # every cell has per-trajectory losses, so no caveat; returns (one per cell) are seed-level by design
+    assert "no per-trajectory losses" not in md and "resampled at the seed level" in md
     cells = json.loads((report_dir / "cells.json").read_text())
     assert cells["schema_version"] == SCHEMA_VERSION and cells["lower_is_better"]["query_loss"] is True
     assert cells["lower_is_better"]["normalized_return"] is False

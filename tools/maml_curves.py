@@ -25,27 +25,38 @@ from pathlib import Path
 import numpy as np
 
 from fsbench import pretrain_cache
+from fsbench.cells import units_of
 from fsbench.paths import data_home
 from fsbench.runner import RunConfig, describe_method, plan
 from fsbench.store import Store
-from fsbench.suite import Unit, get_suite
+from fsbench.suite import get_suite
 
 
 def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu") -> list[dict]:
-    """The curve of every MAML pretraining of a ``seeds``-seed grid over the whole suite, from the cache."""
+    """The curve of every MAML pretraining of a ``seeds``-seed grid over the suite, from the cache.
+
+    A cache entry's name hashes the data of the run that wrote it, so a grid run in one piece and a
+    grid run per env (``--envs E``, as CONTRIBUTING recommends) name their entries differently: both
+    are looked up.
+    """
     suite = get_suite(suite_name)
+    store = Store(suite)
     desc = describe_method("maml", overrides, None)
     if desc.error:
         raise SystemExit(desc.error)
-    jobs = plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), {"maml": (True, desc.config_hash)})
-    units = {Unit(j.env, None) for j in jobs} | {suite.unit(k) for j in jobs for k in (*j.variants, *j.train_variants)}
-    dataset_hash = Store(suite).dataset_hash(sorted(units, key=lambda u: u.key))
+    methods = {"maml": (True, desc.config_hash)}
     root = data_home() / "pretrained" / suite.name / "maml"
+    pieces = {env: [None, (env,)] for env in suite.envs}  # the whole suite in one run, or this env alone
     out = []
-    for job in jobs:
-        path = root / f"{job.cache_name(dataset_hash, device)}.pkl"
-        if not pretrain_cache.usable(path, name="maml", config_hash=desc.config_hash):
-            print(f"missing: {job.env} fold {job.fold} seed {job.seed} ({path})")
+    for job in plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), methods):
+        paths = []
+        for envs in pieces[job.env]:
+            units = units_of(suite, plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds, envs=envs),
+                                         methods))
+            paths.append(root / f"{job.cache_name(store.dataset_hash(units), device)}.pkl")
+        path = next((p for p in paths if pretrain_cache.usable(p, name="maml", config_hash=desc.config_hash)), None)
+        if path is None:
+            print(f"missing: {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
             continue
         curve = pretrain_cache.load(path, name="maml", config_hash=desc.config_hash).meta_curve
         out.append({"env": job.env, "fold": job.fold, "seed": job.seed, "train_variants": list(job.train_variants),
@@ -103,6 +114,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     rows = curves(args.suite, args.seeds, {})
+    if not rows:
+        raise SystemExit(f"no MAML pretraining of suite {args.suite} in {data_home() / 'pretrained'}: run the grid first")
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "maml_curves.json").write_text(json.dumps(rows) + "\n")
     md = table(rows)
