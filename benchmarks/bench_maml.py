@@ -177,7 +177,7 @@ SWEEP: list[tuple[str, dict[str, object]]] = [
 
 def sweep(args: argparse.Namespace) -> None:
     from fsbench.method import method_config
-    from fsbench.runner import PretrainJob, _pretrain_context
+    from fsbench.runner import PretrainJob, pretrain_context
     from fsbench.store import Store
     from fsbench.suite import get_suite
     from fsbench.tasks import folds
@@ -188,7 +188,7 @@ def sweep(args: argparse.Namespace) -> None:
     fold = next(f for f in folds(suite, args.env) if f.category == args.fold)
     job = PretrainJob("maml", "sweep", args.env, fold.category, args.seed, tuple(v.key for v in fold.test),
                       tuple(v.key for v in fold.train))
-    ctx = _pretrain_context(Store(suite), job, "cpu", Path(tempfile.mkdtemp()))
+    ctx = pretrain_context(Store(suite), job, "cpu", Path(tempfile.mkdtemp()))
     print(f"{args.suite} {args.env}, fold {fold.category} (training variants {', '.join(job.train_variants)}; "
           f"the held-out {', '.join(job.variants)} is never read), seed {args.seed}, "
           f"max {args.max_iterations} meta-steps, 1 thread")

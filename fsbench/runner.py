@@ -76,10 +76,10 @@ from fsbench.cells import (
 )
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
 from fsbench.paths import data_home
+from fsbench.policy import reproducible_actor
 from fsbench.provenance import git_commit, run_versions, sha256_json, utc_iso
 from fsbench.results import CellKey, CellResult, ResultsStore, RunRecord
 from fsbench.sandbox import Policy, enforcing, harness_code, plugin_code, policy_for
-from fsbench.policy import reproducible_actor
 from fsbench.store import POLICY, TRAJECTORIES, Store
 from fsbench.suite import Suite, Unit, get_suite
 from fsbench.tasks import DEFAULT_SHOTS, TaskKey, folds, query_indices, support_indices, task_seed
@@ -205,7 +205,13 @@ def fold_of(suite: Suite, variant_key: str) -> str:
 # ------------------------------------------------------------------------------------------ worker side
 
 
-def _pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Path) -> Any:
+def pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Path) -> Any:
+    """The :class:`fsbench.method.PretrainContext` the runner hands ``method.pretrain`` for ``job``: the
+    env's spaces, the base policy and the training-fold variants' trajectories (loaded lazily, on
+    request). Public so a method's author can pretrain exactly as the runner does outside a run (e.g. a
+    validation sweep on a training fold: ``benchmarks/bench_maml.py sweep``); build ``job`` with
+    :func:`plan` or by hand from :func:`fsbench.tasks.folds`.
+    """
     import gymnasium as gym
 
     from fsbench.envs import base_gym_id
@@ -275,7 +281,7 @@ def pretrain_method(method: Any, job: PretrainJob, store: Store, device: str, ca
     """Pretrain a method *instance* for ``job`` exactly as the runner does (the context it gets, the
     data it may see); returns ``method``. :func:`pretrain_task` is this for a registered method name;
     the pytest plugin calls it for method classes that are not registered."""
-    ctx = _pretrain_context(store, job, device, cache_dir)
+    ctx = pretrain_context(store, job, device, cache_dir)
     with plugin_code():
         method.pretrain(ctx)
     return method
@@ -906,6 +912,7 @@ __all__ = [
     "integrity_policy",
     "plan",
     "plan_run",
+    "pretrain_context",
     "pretrain_method",
     "pretrain_task",
     "run",

@@ -139,22 +139,6 @@ def _random_policy(obs_dim: int, act_dim: int, seed: int) -> Any:
     return net.eval()
 
 
-def _numpy_act(net: Any) -> Callable[[np.ndarray], np.ndarray]:
-    """``net.act`` computed with NumPy: tiny per-step batches are far cheaper outside torch (no
-    intra-op thread pool to wake up), and data generation runs one policy call per env step."""
-    layers = [(lin.weight.detach().numpy().astype(np.float64).T, lin.bias.detach().numpy().astype(np.float64))
-              for lin in net.linear_layers()]
-
-    def act(obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, np.float64)
-        for w, b in layers[:-1]:
-            x = np.maximum(x @ w + b, 0.0)
-        w, b = layers[-1]
-        return np.tanh(x @ w + b).astype(np.float32)
-
-    return act
-
-
 @functools.lru_cache(maxsize=8)
 def _generate(env: str, seed: int, shots: int, steps: int) -> tuple[Any, ...]:
     """Rollouts of random target policies: (base net, training tasks, support trajectories, query obs, fold).
@@ -163,6 +147,7 @@ def _generate(env: str, seed: int, shots: int, steps: int) -> tuple[Any, ...]:
     """
     import fsbench  # noqa: F401  (registers the fsbench/* envs)
     from fsbench.envs import base_gym_id
+    from fsbench.policy import reproducible_actor
     from fsbench.rollouts import rollout
     from fsbench.seeding import derive_seed
     from fsbench.variants import categories, list_variants
@@ -179,7 +164,7 @@ def _generate(env: str, seed: int, shots: int, steps: int) -> tuple[Any, ...]:
 
     def trajectories(variant: Any, n: int, t: int, purpose: str) -> Trajectories:
         target = _random_policy(obs_dim, act_dim, derive_seed("check_method", variant.key, "target", seed))
-        traj, _ = rollout(lambda: gym.make(variant.gym_id), _numpy_act(target), n, t,
+        traj, _ = rollout(lambda: gym.make(variant.gym_id), reproducible_actor(target), n, t,
                           seed=("check_method", variant.key, purpose, seed))
         assert traj is not None
         return traj

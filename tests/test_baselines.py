@@ -8,7 +8,6 @@ with the public API, not against recorded constants.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,7 +22,7 @@ from fsbench.suite import get_suite
 from fsbench.tasks import TaskKey, query_indices, support_indices, task_seed
 
 fsbench_methods = pytest.importorskip("fsbench_methods", reason="install the plugin: pip install -e methods --no-deps")
-from fsbench_methods.common import glorot_network  # noqa: E402
+from fsbench_methods.common import glorot_network
 
 SUITE = get_suite("tiny")
 VARIANTS = ("massinc-200-torsogeom", "frictiondec-50-footgeom")
@@ -68,11 +67,11 @@ def test_scratch_zero_shot_is_a_fresh_network_per_task(cells: dict, built_tiny: 
 def test_mean_predicts_zeros_at_zero_shots_and_the_support_mean_after(cells: dict, built_tiny: Any) -> None:
     for key in KEYS:
         for seed in (0, 1):
-            q_obs, q_act, _ = _query(built_tiny, key, 0, seed)
+            _, q_act, _ = _query(built_tiny, key, 0, seed)
             zero = cells["mean", key, 0, seed]
             assert zero.query_loss == pytest.approx(float(np.mean(q_act.astype(np.float64) ** 2)), rel=1e-6)
             assert zero.query_loss == pytest.approx(zero.zero_action_loss, rel=1e-9)
-            q_obs, q_act, support = _query(built_tiny, key, 2, seed)
+            _, q_act, support = _query(built_tiny, key, 2, seed)
             mean = support.flat()[1].astype(np.float64).mean(axis=0).astype(np.float32)
             expected = float(np.mean((mean.astype(np.float64) - q_act) ** 2))
             assert cells["mean", key, 2, seed].query_loss == pytest.approx(expected, rel=1e-6)
@@ -80,8 +79,9 @@ def test_mean_predicts_zeros_at_zero_shots_and_the_support_mean_after(cells: dic
 
 
 def test_mean_passes_the_conformance_checks() -> None:
-    from fsbench.testing import check_method
     from fsbench_methods import MeanAction
+
+    from fsbench.testing import check_method
 
     report = check_method(MeanAction)
     assert "zero_shot" in report.passed and "adapt" in report.passed

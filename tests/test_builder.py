@@ -21,6 +21,7 @@ from click.testing import CliRunner
 
 from fsbench import builder
 from fsbench.builder import build, build_unit, checkpoint_steps, read_progress, rollout_seed, unit_complete
+from fsbench.policy import reproducible_actor
 from fsbench.store import (
     FINAL_OBS,
     MANIFEST,
@@ -32,7 +33,6 @@ from fsbench.store import (
     sha256_file,
     write_manifest_file,
 )
-from fsbench.policy import reproducible_actor
 from fsbench.suite import Suite, get_suite
 
 TINY_KEYS = ["Hopper/base", "Hopper/massinc-200-torsogeom", "Hopper/jointdec-50-thighjoint",

@@ -6,13 +6,13 @@ The header of every written file says which command, commit and dataset produced
 from __future__ import annotations
 
 from collections.abc import Sequence
-from datetime import UTC, datetime
 from pathlib import Path
 
 import click
 
 from fsbench.errors import DataError, UnknownNameError
 from fsbench.leaderboard import render_csv, render_json, render_markdown, write_leaderboards
+from fsbench.provenance import utc_now
 from fsbench.report import write_cell_files
 from fsbench.results import CellResult, ResultsStore, RunRecord
 
@@ -59,8 +59,7 @@ def header_lines(
     stamps = sorted(s for r in runs for s in (r.started_at, r.finished_at) if s)
     if stamps:
         lines.append(f"Results recorded: {stamps[0]} to {stamps[-1]}")
-    now = datetime.now(UTC).isoformat(timespec="seconds")
-    lines.append(f"Rendered: {now} from `{results}` by `{rendered_by}`")
+    lines.append(f"Rendered: {utc_now()} from `{results}` by `{rendered_by}`")
     return lines
 
 
