@@ -204,7 +204,9 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     # Each epoch's permuted data, gathered once; a minibatch is then a strided view, no copy per step.
     x_perm = torch.empty(b, n, x_all.shape[1], dtype=x_all.dtype, device=device)
     y_perm = torch.empty(b, n, y_all.shape[1], dtype=y_all.dtype, device=device)
-    batches = [(x_perm[:, s:s + bs], y_perm[:, s:s + bs], min(bs, n - s)) for s in range(0, n, bs)]
+    used = config.samples_per_epoch(n)
+    batches = [(x_perm[:, s:min(s + bs, used)], y_perm[:, s:min(s + bs, used)], min(bs, used - s))
+               for s in range(0, used, bs)]
     losses = torch.zeros(config.epochs, b, dtype=torch.float64, device=device)
     lrs: list[float] = []
     steps = 0
@@ -223,7 +225,7 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
         step_schedule(sched)
     with torch.no_grad():
         stack.write_back(nets)
-    per_task = (losses / max(n, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / n
+    per_task = (losses / max(used, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / n
     for net in nets:
         net.eval()
     return [FitResult([float(v) for v in per_task[i]], list(lrs), steps) for i in range(b)]

@@ -38,12 +38,25 @@ class BCConfig:
     batch_size: int = 256
     """Minibatch size. The paper gives none; 256 is SB3 SAC's batch size, so a 1-shot support (1000
     samples) gives 4 steps per epoch and 80 in all, a 50-shot support 196 per epoch."""
+    epoch_samples: int | None = None
+    """At most this many samples per epoch: the first ``epoch_samples`` of the epoch's random
+    permutation, so each epoch trains on a fresh random subset (``None``, or a value of at least the
+    data's size: every sample, bitwise the loop without the option). Bounds the cost of a pass over a
+    large pool (Multi-Task pretraining on big folds) without changing the schedule's shape."""
     fused_adam: bool = False
     """Use torch's fused Adam kernel (one pass over the parameters, several times faster than the
     default single-tensor Adam on a CPU). The same update up to float rounding, but not bitwise, and
     BC's many Adam steps amplify rounding differences, so off by default: stored results keep the
     default Adam's numbers. :func:`fsbench.batched.fit_batch` honours it too (bitwise equal to ``fit``
     either way)."""
+
+    def __post_init__(self) -> None:
+        if self.epoch_samples is not None and self.epoch_samples < 1:
+            raise ValueError(f"epoch_samples must be at least 1 (or None for every sample), got {self.epoch_samples}")
+
+    def samples_per_epoch(self, n: int) -> int:
+        """How many of ``n`` samples an epoch trains on."""
+        return n if self.epoch_samples is None else min(n, self.epoch_samples)
 
     def milestone_epochs(self) -> list[int]:
         """Epoch indices (0-based, after which the lr drops): 20 epochs -> [10, 15]; 50 -> [25, 37]."""
@@ -94,20 +107,21 @@ def fit(net: nn.Module, obs: np.ndarray | torch.Tensor, actions: np.ndarray | to
     gen = torch.Generator(device="cpu").manual_seed(derive_seed("fit", seed))
     losses, lrs, steps = [], [], 0
     n = len(x)
+    used = config.samples_per_epoch(n)
     net.train()
     for _ in range(config.epochs):
         lrs.append(opt.param_groups[0]["lr"])
         order = torch.randperm(n, generator=gen).to(device)
         total = 0.0
-        for start in range(0, n, config.batch_size):
-            idx = order[start:start + config.batch_size]
+        for start in range(0, used, config.batch_size):
+            idx = order[start:min(start + config.batch_size, used)]
             loss = nn.functional.mse_loss(net(x[idx]), y[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += float(loss.detach()) * len(idx)
             steps += 1
-        losses.append(total / max(n, 1))
+        losses.append(total / max(used, 1))
         step_schedule(sched)
     net.eval()
     return FitResult(losses, lrs, steps)

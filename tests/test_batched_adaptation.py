@@ -137,6 +137,37 @@ def test_fit_batch_equals_fit_over_seeds(seed, fused):
             assert torch.equal(p, q)
 
 
+@pytest.mark.parametrize("cap", [None, 5000, 450, 256])
+def test_epoch_samples(cap):
+    """``epoch_samples`` trains on the first ``cap`` samples of each epoch's permutation (a fresh subset
+    each epoch) and changes nothing at or above the data's size; ``fit_batch`` honours it bitwise."""
+    config = BCConfig(epochs=3, batch_size=128, lr=3e-3, epoch_samples=cap)
+    g = np.random.default_rng(5)
+    sizes = [700, 1000]
+    data = [(g.standard_normal((n, OBS)).astype(np.float32), g.uniform(-1, 1, (n, ACT)).astype(np.float32))
+            for n in sizes]
+    nets = [PolicyNetwork(OBS, ACT) for _ in sizes]
+    ref = [copy.deepcopy(n) for n in nets]
+    ref_results = [fit(r, o, a, config, seed=i) for i, (r, (o, a)) in enumerate(zip(ref, data, strict=True))]
+    used = [n if cap is None else min(n, cap) for n in sizes]
+    assert [r.steps for r in ref_results] == [3 * -(-u // 128) for u in used]
+    full = [copy.deepcopy(n) for n in nets]
+    full_results = [fit(f, o, a, BCConfig(epochs=3, batch_size=128, lr=3e-3), seed=i)
+                    for i, (f, (o, a)) in enumerate(zip(full, data, strict=True))]
+    for u, n, r, f, fr in zip(used, sizes, ref, full, full_results, strict=True):
+        same = all(torch.equal(p, q) for p, q in zip(r.parameters(), f.parameters(), strict=True))
+        assert same == (u == n)  # a cap at or above the size is bitwise the full pass
+        if u == n:
+            assert fr == ref_results[sizes.index(n)]
+    results = fit_batch(nets, [o for o, _ in data], [a for _, a in data], config, [0, 1])
+    assert results == ref_results
+    for r, n in zip(ref, nets, strict=True):
+        for p, q in zip(r.parameters(), n.parameters(), strict=True):
+            assert torch.equal(p, q)
+    with pytest.raises(ValueError, match="epoch_samples must be at least 1"):
+        BCConfig(epoch_samples=0)
+
+
 def test_zero_shot_and_empty_batches():
     method = pretrained(FineTuning)
     adapt_many([], [])

@@ -43,6 +43,14 @@ class MultiTask(PolicyMethod):
         (``sweeps/README.md``, training folds only) kept it: batch 4096 was 16 % worse on the criterion
         (geomean 0.0745 vs 0.0642 at weight decay 1e-5), batch 256 (weight decay 0) 27 % worse than
         1024 at the same decay."""
+        pretrain_epoch_samples: int = ranged(300_000, ge=1)
+        """Samples per pretraining epoch, a fresh random subset of the pool each epoch
+        (:attr:`fsbench.training.BCConfig.epoch_samples`). It bounds the cost on big folds: a fold of
+        12 training variants pools 1.2M samples, and 50 full passes would cost ~4x a small fold's. The
+        paper's epochs are full passes (over ~100 variants, on a GPU); 300k is a small mini fold's whole
+        pool (3 variants x 100 x 1000 steps; HalfCheetah's 2 pool 200k), so on those folds every epoch is
+        still a full pass, bitwise what it was before the option, and pretraining costs the same
+        (~15M samples, ~15k Adam steps at batch 1024) whatever the pool."""
 
     uses_folds = True
 
@@ -78,4 +86,5 @@ class MultiTask(PolicyMethod):
         """The pretraining schedule as a :class:`fsbench.training.BCConfig`."""
         cfg = self.config
         return BCConfig(epochs=cfg.pretrain_epochs, lr=cfg.pretrain_lr, weight_decay=cfg.pretrain_weight_decay,
-                        milestones=tuple(cfg.pretrain_milestones), batch_size=cfg.pretrain_batch_size)
+                        milestones=tuple(cfg.pretrain_milestones), batch_size=cfg.pretrain_batch_size,
+                        epoch_samples=cfg.pretrain_epoch_samples)
