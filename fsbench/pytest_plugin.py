@@ -293,6 +293,7 @@ class FsbenchSession:
             (cell,) = evaluate_cells(job, [cell_key], str(cache), suite.name, self.root, episodes, run_id)
         finally:
             torch.set_num_threads(threads)
+        cell = dataclasses.replace(cell, data_hash=dataset.manifest_hash)  # the job's data, as the runner records it
         if self._results is not None:
             self._results.record(cell)
         self.cells[(cell.key, cell.config_hash)] = cell

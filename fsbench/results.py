@@ -21,12 +21,15 @@ from typing import Any, Literal, Self
 from fsbench.errors import DataError
 from fsbench.provenance import sha256_json, utc_now
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """``PRAGMA user_version`` of the schema this module writes; bump it and add a migration on change.
 
 Version 2 added, per cell, the zero-action loss, the random-policy return and the per-trajectory
 query losses (:data:`DETAIL_FIELDS`); a version-1 store is upgraded in place when opened (its old
-cells simply have none of them, and :mod:`fsbench.stats` falls back to cell-level statistics)."""
+cells simply have none of them, and :mod:`fsbench.stats` falls back to cell-level statistics).
+Version 3 added the cell's :attr:`CellResult.data_hash` (the data its pretraining and evaluation
+read), so a resumed run recomputes a cell whose data changed instead of keeping it; cells of older
+stores have none and count as done, as they did before."""
 
 APPLICATION_ID = 0x46534248  # "FSBH"
 """``PRAGMA application_id`` marking a SQLite file as an fsbench results store."""
@@ -124,6 +127,11 @@ class CellResult:
     trajectory index order; ``query_loss`` is their mean. ``None`` for cells written before schema 2."""
     trajectory_zero_losses: tuple[float, ...] | None = None
     """The zero-action loss of each query trajectory, aligned with ``trajectory_losses``."""
+    data_hash: str | None = None
+    """:meth:`fsbench.store.Store.dataset_hash` of the units the cell's pretraining job read (the env's
+    base, the evaluated variants, the training-fold variants): a run skips a finished cell only when
+    this still matches, so e.g. a suite that gains training-only variants gets its fold methods'
+    cells recomputed. ``None`` for cells recorded before schema 3 (kept as done, as before)."""
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -194,6 +202,7 @@ class CellResult:
             random_reward=_float("random_reward"),
             trajectory_losses=_floats("trajectory_losses"),
             trajectory_zero_losses=_floats("trajectory_zero_losses"),
+            data_hash=_str("data_hash"),
         )
 
 
@@ -293,6 +302,7 @@ CREATE TABLE cells (
     random_reward     REAL,
     trajectory_losses TEXT,
     trajectory_zero_losses TEXT,
+    data_hash         TEXT,
     UNIQUE (method, suite, env, fold, variant, shots, seed, config_hash)
 );
 CREATE INDEX cells_by_method ON cells (method, config_hash, status);
@@ -308,6 +318,7 @@ _CELL_COLUMNS: tuple[str, ...] = (
     "started_at",
     "finished_at",
     *DETAIL_FIELDS,
+    "data_hash",
 )
 _RUN_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(RunRecord))
 _EXPORT_RUN_COLUMNS: tuple[str, ...] = tuple(
@@ -321,6 +332,7 @@ _MIGRATIONS: dict[int, tuple[str, ...]] = {
         "ALTER TABLE cells ADD COLUMN trajectory_losses TEXT",
         "ALTER TABLE cells ADD COLUMN trajectory_zero_losses TEXT",
     ),
+    2: ("ALTER TABLE cells ADD COLUMN data_hash TEXT",),
 }
 """Statements that take a store from version ``v`` to ``v + 1`` (adding columns only: old rows stay as they are)."""
 
@@ -576,12 +588,17 @@ class ResultsStore:
         cells an earlier run finished without them (``--episodes 0``), instead of skipping them and
         leaving their reward empty.
         """
+        return set(self.done_data(method, config_hash, with_reward=with_reward))
+
+    def done_data(self, method: str, config_hash: str, *, with_reward: bool = False) -> dict[CellKey, str | None]:
+        """:meth:`done_keys` with each cell's :attr:`CellResult.data_hash` (``None`` before schema 3)."""
         reward = " AND reward IS NOT NULL" if with_reward else ""
         rows = self._conn.execute(
-            f"SELECT {', '.join(KEY_FIELDS)} FROM cells WHERE method = ? AND config_hash = ? AND status = 'ok'{reward}",
+            f"SELECT {', '.join(KEY_FIELDS)}, data_hash FROM cells WHERE method = ? AND config_hash = ? "
+            f"AND status = 'ok'{reward}",
             (method, config_hash),
         ).fetchall()
-        return {CellKey.from_dict(dict(r)) for r in rows}
+        return {CellKey.from_dict(dict(r)): r["data_hash"] for r in rows}
 
     def cells(
         self,

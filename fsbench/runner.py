@@ -56,7 +56,7 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -692,6 +692,11 @@ class RunPlan:
     jobs: list[PretrainJob]
     units: list[Unit]
     dataset: DatasetIdentity
+    job_data: dict[PretrainJob, str]
+    """Per job, :meth:`fsbench.store.Store.dataset_hash` of the units it reads (:func:`fsbench.cells.units_of`
+    of the job alone): its pretraining cache key and the :attr:`CellResult.data_hash` of its cells. Per job,
+    not per run, so a grid run in pieces (``--envs``, ``--method``) names and resumes the same way as
+    one run of everything."""
 
     def cells(self, config: RunConfig) -> list[tuple[PretrainJob, CellKey]]:
         """Every cell of the grid with the job whose pretrained state it adapts, in plan order."""
@@ -738,7 +743,7 @@ def plan_run(config: RunConfig, state: _RunState | None = None, progress: bool =
     # The data this run reads (not the whole suite): a suite that grows, or a run restricted with
     # --envs/--variants, keeps the hash (and the pretraining cache) of the units it actually uses.
     return RunPlan(suite, store, methods, {n: f"{e.distribution} {e.version}" for n, e in entries.items()}, jobs, units,
-                   dataset_identity(store, units))
+                   dataset_identity(store, units), {j: store.dataset_hash(units_of(suite, [j])) for j in jobs})
 
 
 def run_record(name: str, config: dict[str, Any], config_hash: str, suite: str, manifest_hash: str, plugin: str,
@@ -757,26 +762,27 @@ def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
                                                       p.dataset.manifest_hash, p.plugins[name], config.device,
                                                       config.command or " ".join(sys.argv)))
                    for name, d in p.methods.items()}
-        # A cell counts as done when it finished ok, and, if this run measures rewards, has one.
-        done = ({name: results.done_keys(name, d.config_hash, with_reward=config.episodes > 0) for name, d in p.methods.items()}
-                if not config.force else {name: set() for name in p.methods})
+        # A cell counts as done when it finished ok on the data its job reads now (cells from before
+        # schema 3 have no data hash and count as done, as before), and, if this run measures rewards, has one.
+        done = ({name: results.done_data(name, d.config_hash, with_reward=config.episodes > 0) for name, d in p.methods.items()}
+                if not config.force else {name: {} for name in p.methods})
         todo: dict[PretrainJob, list[CellKey]] = {}
         skipped = 0
         for job, key in p.cells(config):
-            if key in done[job.method]:
+            if key in done[job.method] and done[job.method][key] in (None, p.job_data[job]):
                 skipped += 1
             else:
                 todo.setdefault(job, []).append(key)
         state.cells, state.skipped = sum(len(v) for v in todo.values()), skipped
 
-        def store(cells: list[CellResult]) -> None:
+        def store(cells: list[CellResult], job: PretrainJob) -> None:
             for cell in cells:
-                results.record(cell)
+                results.record(replace(cell, data_hash=p.job_data[job]))
                 state.counts[cell.status] += 1
 
         cache_of, pretrain_errors = _pretrain(config, p, state, list(todo), progress)
         for job, error in pretrain_errors.items():
-            store([error_cell(k, "pretrain failed: " + error, run_ids[job.method], job.config_hash) for k in todo.pop(job)])
+            store([error_cell(k, "pretrain failed: " + error, run_ids[job.method], job.config_hash) for k in todo.pop(job)], job)
         _evaluate(config, p, state, todo, cache_of, run_ids, store, progress)
         for rid in run_ids.values():
             results.finish_run(rid)
@@ -804,7 +810,7 @@ def _pretrain(config: RunConfig, p: RunPlan, state: _RunState, jobs: list[Pretra
     the error of each job whose pretraining failed."""
     cache_root = _cache_root(config, p.suite)
     pending = sorted(jobs, key=lambda j: (j.method, j.env, str(j.fold), j.seed))
-    cache_of = {j: str(cache_root / j.method / f"{j.cache_name(p.dataset.manifest_hash, config.device)}.pkl")
+    cache_of = {j: str(cache_root / j.method / f"{j.cache_name(p.job_data[j], config.device)}.pkl")
                 for j in pending}
     to_pretrain = [j for j in pending if not pretrain_cache.usable(Path(cache_of[j]), name=j.method, config_hash=j.config_hash)]
     if not to_pretrain:
@@ -844,7 +850,7 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
         job, keys = tasks[i][:2]
         if cells is None:  # the task itself died (its worker crashed or timed out, an unpicklable pretrained state)
             cells = [error_cell(k, _task_failure(error), run_ids[job.method], job.config_hash) for k in keys]
-        store(cells)
+        store(cells, job)
         if bar is not None:
             _update(bar, bar.n + len(cells))
 

@@ -353,7 +353,8 @@ INSERT INTO cells (method, suite, env, fold, variant, shots, seed, config_hash, 
 
 
 def test_schema_1_store_is_migrated_in_place(tmp_path: Path) -> None:
-    """A store written by schema 1 opens, is upgraded, keeps its cells (without per-trajectory losses)."""
+    """A store written by schema 1 opens, is upgraded (through 2 to 3), keeps its cells (without per-trajectory
+    losses or data hash: they count as done, as before)."""
     path = tmp_path / "old.sqlite"
     conn = sqlite3.connect(path)
     conn.executescript(_SCHEMA_V1_CELLS)
@@ -362,16 +363,18 @@ def test_schema_1_store_is_migrated_in_place(tmp_path: Path) -> None:
     conn.commit()
     conn.close()
     with ResultsStore(path, create=False) as s:
-        assert s.schema_version == SCHEMA_VERSION == 2
+        assert s.schema_version == SCHEMA_VERSION == 3
         [old] = s.cells()
         assert old.query_loss == 0.25 and old.trajectory_losses is None and old.zero_action_loss is None
+        assert old.data_hash is None and s.done_data("finetune", "h") == {old.key: None}
         assert old.normalized_query_loss is None
         new = replace(old, key=replace(old.key, seed=1), zero_action_loss=0.5, random_reward=-3.0, reward=50.0,
-                      target_reward=100.0, trajectory_losses=(0.2, 0.3), trajectory_zero_losses=(0.4, 0.6))
+                      target_reward=100.0, trajectory_losses=(0.2, 0.3), trajectory_zero_losses=(0.4, 0.6),
+                      data_hash="d" * 64)
         s.record(new)
     with ResultsStore(path, create=False) as s:  # reopening does not migrate twice
         cells = s.cells()
-        assert cells[1] == new and cells[1].normalized_query_loss == 0.5
+        assert cells[1] == new and cells[1].normalized_query_loss == 0.5 and cells[1].data_hash == "d" * 64
         assert cells[1].normalized_return == pytest.approx((50 + 3) / (100 + 3))
         [_, row] = s.export_rows()
         assert row["trajectory_losses"] == [0.2, 0.3]  # a JSON array in exports, not JSON text

@@ -176,3 +176,35 @@ def test_shipped_training_units_need_no_sb3_zip(built_withtrain: Path, tmp_path:
     code, out, _ = cli(capsys, "data", "build", "--suite", "withtrain", "--root", str(fresh_root), "--role", "base",
                        "--only", "Hopper/jointdec-25-legjoint", "--no-progress")
     assert code != 0 and "has no base unit in Hopper/jointdec-25-legjoint" in out + _
+
+
+def test_a_fold_whose_pool_grew_is_recomputed(built_withtrain: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              _spy_plugin: None) -> None:
+    """Cells remember the data their job read (``data_hash``): after the suite gains a training-only
+    variant, a resumed run recomputes the folds whose pool grew and skips the others."""
+    import shutil
+
+    root = tmp_path / "store"
+    shutil.copytree(built_withtrain, root)
+    monkeypatch.setenv("FSBENCH_SPY_DIR", str(tmp_path / "spy"))
+    results = tmp_path / "r.sqlite"
+
+    def spy_run() -> dict:
+        return run(RunConfig(methods=("spy",), suite="withtrain", shots=(0, 1), seeds=1, workers=1, results=results,
+                             store_root=str(root)), progress=False)
+
+    first = spy_run()
+    assert (first["ok"], first["skipped"]) == (4, 0)
+    with ResultsStore(results, create=False) as store:
+        before = {c.key.fold: c.data_hash for c in store.cells()}
+    assert spy_run()["skipped"] == 4  # nothing changed: everything is done
+    # a third training-only variant, of the joint category: the mass fold's pool grows, the joint fold's does not
+    (root / USER_SUITE_FILE).write_text(SUITE_TOML.replace('"Hopper/jointdec-25-legjoint"]',
+                                                           '"Hopper/jointdec-25-legjoint", "Hopper/jointdec-50-footjoint"]'))
+    suite = get_suite("withtrain", root)
+    assert build(suite, root=root, progress=False).built == ["Hopper/jointdec-50-footjoint"]
+    again = spy_run()
+    assert (again["ok"], again["skipped"]) == (2, 2)
+    with ResultsStore(results, create=False) as store:
+        after = {c.key.fold: c.data_hash for c in store.cells()}
+    assert after["joint"] == before["joint"] and after["mass"] != before["mass"]

@@ -35,9 +35,9 @@ from fsbench.suite import get_suite
 def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu") -> list[dict]:
     """The curve of every MAML pretraining of a ``seeds``-seed grid over the suite, from the cache.
 
-    A cache entry's name hashes the data of the run that wrote it, so a grid run in one piece and a
-    grid run per env (``--envs E``, as CONTRIBUTING recommends) name their entries differently: both
-    are looked up.
+    A cache entry's name hashes the data of its job (:attr:`fsbench.runner.RunPlan.job_data`); stores
+    written before that hashed the data of the whole run, so a grid run in one piece and one run per
+    env (``--envs E``) named their entries differently: all three names are looked up.
     """
     suite = get_suite(suite_name)
     store = Store(suite)
@@ -49,7 +49,7 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
     pieces = {env: [None, (env,)] for env in suite.envs}  # the whole suite in one run, or this env alone
     out = []
     for job in plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), methods):
-        paths = []
+        paths = [root / f"{job.cache_name(store.dataset_hash(units_of(suite, [job])), device)}.pkl"]
         for envs in pieces[job.env]:
             units = units_of(suite, plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds, envs=envs),
                                          methods))
