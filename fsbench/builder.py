@@ -255,7 +255,8 @@ def _batched_model(suite: Suite, unit: Unit, store: Store, manifest: dict[str, A
 
 
 def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
-    """The units whose policy is missing, one group per env (each is one batched training task)."""
+    """The units whose policy is missing, one group per env (each is one batched training task), the
+    costliest first."""
     groups: dict[str, list[Unit]] = {}
     for u in todo:
         try:
@@ -267,7 +268,8 @@ def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
         if m and policy_intact(store, u, m):
             continue
         groups.setdefault(u.env, []).append(u)
-    return list(groups.values())
+    # the longest group first (agents x steps), so the others fill the remaining workers around it
+    return sorted(groups.values(), key=lambda g: -len(g) * store.suite.sac.steps_for(g[0].env))
 
 
 def _train_batched_groups(store: Store, todo: list[Unit], map_units: Callable[..., Any], root_arg: str,
