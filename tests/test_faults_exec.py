@@ -28,7 +28,6 @@ from cli_helpers import cli, plugins_on_path
 
 from fsbench.builder import checkpoint_steps, read_progress
 from fsbench.results import CellKey, ResultsStore
-from fsbench.runner import RunConfig, run
 from fsbench.store import Store
 from fsbench.suite import get_suite
 
@@ -139,7 +138,11 @@ def stop(proc: subprocess.Popen[bytes], sig: signal.Signals, group: bool) -> flo
 
 
 def _task(kind: str, arg: Any = None) -> Any:
-    """A worker task for the backend tests (module-level, so spawned workers can unpickle it)."""
+    """A worker task for the backend tests (module-level, so spawned workers can unpickle it).
+
+    Unpickling it imports this module in every worker the pool (re)starts, so the module imports
+    nothing that pulls in torch (``fsbench.runner`` is imported by the tests that run tasks): torch's
+    ~3 s of CPU per worker start was most of what the pool tests cost."""
     if kind == "exit":
         os._exit(arg)
     if kind == "segv":
@@ -360,6 +363,8 @@ def test_snooping_methods_get_integrity_errors(built_tiny: Any, tmp_path: Path,
     """Methods that open the query trajectories of the very variant they are evaluated on (in ``adapt``;
     in ``predict``, catching the refusal) or the results store (in ``pretrain``) fail with an integrity
     error naming the file; nothing is read, and the rest of the run is unaffected."""
+    from fsbench.runner import RunConfig, run
+
     results = tmp_path / "snoop.sqlite"
     query = Path(Store(SUITE, built_tiny.root).file_path(SUITE.unit(f"Hopper/{MASS}"), "trajectories.npz") or "")
     query, store = query.resolve(), results.resolve()
@@ -430,6 +435,8 @@ def test_stopped_runs_keep_their_cells_and_resume_to_the_uninterrupted_store(bui
     time it stops within seconds, keeps every finished cell and leaves no process behind; the first
     two say what they kept and how to resume. The final rerun completes the grid, and its store equals
     an uninterrupted run's (same cells, same query losses)."""
+    from fsbench.runner import RunConfig, run
+
     results = tmp_path / "stopped.sqlite"
     args = _stoppable_args(built_tiny.root, results)
     env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="3")  # long enough that every stop lands mid-way, batched cells too

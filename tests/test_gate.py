@@ -182,6 +182,18 @@ def _run(profile: Profile, root: Path, tmp_path: Path, *methods: str) -> list[Ce
     return run_profile(prof, tmp_path / "results.sqlite", store_root=str(root))
 
 
+BROKEN = ("finetune-glorot", "finetune-fewsteps")
+
+
+@pytest.fixture(scope="module")
+def broken_cells(small_profile: Profile, built_tiny, gate_plugin,
+                 tmp_path_factory: pytest.TempPathFactory) -> dict[str, list[CellResult]]:
+    """One run of both broken Fine-Tunings and Scratch (one pool start-up, Scratch's cells once); per broken
+    method, its cells and Scratch's, as a run of that method and Scratch alone would store them."""
+    cells = _run(small_profile, built_tiny.root, tmp_path_factory.mktemp("gate-broken"), *BROKEN, "scratch")
+    return {m: [c for c in cells if c.key.method in (m, "scratch")] for m in BROKEN}
+
+
 def test_a_honest_rerun_passes(recorded: Reference, small_profile: Profile, built_tiny, tmp_path: Path) -> None:
     assert recorded.path is not None and recorded.path.is_file() and recorded.path.with_suffix(".md").is_file()
     cells = _run(small_profile, built_tiny.root, tmp_path)
@@ -195,10 +207,9 @@ def test_a_honest_rerun_passes(recorded: Reference, small_profile: Profile, buil
     assert report.render().splitlines()[-1].startswith("GATE PASS: 4 reference cell(s)")
 
 
-def test_b_glorot_initialised_finetune_fails(recorded: Reference, small_profile: Profile, built_tiny, gate_plugin,
-                                             tmp_path: Path) -> None:
-    cells = _run(small_profile, built_tiny.root, tmp_path, "finetune-glorot", "scratch")
-    report = compare(cells, recorded, method_map={"finetune-glorot": "finetune"},
+def test_b_glorot_initialised_finetune_fails(recorded: Reference, small_profile: Profile, built_tiny,
+                                             broken_cells: dict[str, list[CellResult]]) -> None:
+    report = compare(broken_cells["finetune-glorot"], recorded, method_map={"finetune-glorot": "finetune"},
                      fingerprint=data_fingerprint(small_profile, str(built_tiny.root)))
     assert not report.passed
     failed = {(c.method, c.shots): c for c in report.failures}
@@ -210,10 +221,9 @@ def test_b_glorot_initialised_finetune_fails(recorded: Reference, small_profile:
     assert "GATE FAIL: 2 of 4 reference cell(s) regressed" in text
 
 
-def test_c_two_gradient_steps_of_adaptation_fail(recorded: Reference, small_profile: Profile, built_tiny, gate_plugin,
-                                                 tmp_path: Path) -> None:
-    cells = _run(small_profile, built_tiny.root, tmp_path, "finetune-fewsteps", "scratch")
-    report = compare(cells, recorded, method_map={"finetune-fewsteps": "finetune"},
+def test_c_two_gradient_steps_of_adaptation_fail(recorded: Reference, small_profile: Profile, built_tiny,
+                                                 broken_cells: dict[str, list[CellResult]]) -> None:
+    report = compare(broken_cells["finetune-fewsteps"], recorded, method_map={"finetune-fewsteps": "finetune"},
                      fingerprint=data_fingerprint(small_profile, str(built_tiny.root)))
     by_shots = {c.shots: c for c in report.checks if c.method == "finetune"}
     assert by_shots[0].status == "pass"                           # 0-shot never adapts: identical

@@ -8,9 +8,11 @@ Ray's worker processes, never in the test.
 
 What must hold (issue #15, "Scale-out on a real cluster"):
 
-- a build whose worker node dies mid-SAC reports that unit as failed and stores the others; the same
-  command then resumes the unit from its SAC checkpoint (``training.resumed_from``), and the store ends
-  with every unit once, ``fsbench data verify`` clean and no build leftovers in ``_work``;
+- a build whose worker node dies mid-SAC reports that unit as failed and stores the others (the cluster
+  builds two units, one per node; the rest of the store is the session's ``built_tiny``, which the build
+  skips as complete); the same command then resumes the unit from its SAC checkpoint
+  (``training.resumed_from``), and the store ends with every unit once, ``fsbench data verify`` clean
+  and no build leftovers in ``_work``;
 - a run whose worker node dies mid-task records that task's cells as errors; the same command then
   redoes exactly those cells (no duplicate rows), and every loss equals the local backend's.
 
@@ -36,6 +38,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -54,6 +57,10 @@ SUITE = "tiny"
 SPY_PLUGIN = Path(__file__).parent / "plugins" / "spy"
 CHECKPOINT_EVERY = 200
 """tiny's ``[sac] checkpoint_every`` (of 400 steps): a unit whose checkpoint says 200 is mid-SAC."""
+TO_BUILD = ("Hopper/massinc-200-torsogeom", "Hopper/jointdec-50-thighjoint")
+"""The units the cluster builds: the others are copied from the session's ``built_tiny`` (the build skips
+them), so the cluster trains SAC for one unit per node (the head's and the worker node's) instead of the
+whole suite, and the kill still lands in one of them: one task per node, as two 1-CPU nodes run two."""
 RUN_SHOTS = (1, 10)
 SPY_SLEEP_S = 1.0
 """The spy method (tests/plugins/spy) sleeps this long in every ``adapt`` and then writes a record: a record
@@ -249,6 +256,13 @@ def unit_dirs(root: Path) -> list[str]:
     return sorted(str(p.parent.relative_to(root)) for p in root.glob("*/*/manifest.json"))
 
 
+def seed_store(built_tiny: Any, root: Path, leave_out: tuple[str, ...] = ()) -> None:
+    """``root``: a copy of the session's built ``tiny`` without the units ``leave_out`` (for the cluster to build)."""
+    built_tiny.copy(root)
+    for key in leave_out:
+        shutil.rmtree(root / key)
+
+
 def cell_rows(results: Path) -> list[tuple[str, str, int, int, str, float | None]]:
     with sqlite3.connect(results) as db:
         return db.execute("SELECT method, variant, shots, seed, status, query_loss FROM cells "
@@ -258,13 +272,15 @@ def cell_rows(results: Path) -> list[tuple[str, str, int, int, str, float | None
 # ------------------------------------------------------------------------------------------ build
 
 
-def test_build_on_the_cluster_survives_a_killed_worker_node(cluster: Cluster) -> None:
+def test_build_on_the_cluster_survives_a_killed_worker_node(cluster: Cluster, built_tiny: Any) -> None:
     from fsbench.builder import unit_complete
     from fsbench.store import Store
     from fsbench.suite import get_suite
 
     suite = get_suite(SUITE)
     root = cluster.base / "store"
+    seed_store(built_tiny, root, TO_BUILD)
+    copied = [u.key for u in suite.units() if u.key not in TO_BUILD]
     build = ["data", "build", "--suite", SUITE, "--backend", "ray", "--address", cluster.address, "--root", str(root),
              "--no-progress"]
     worker = cluster.workers[-1]
@@ -295,8 +311,9 @@ def test_build_on_the_cluster_survives_a_killed_worker_node(cluster: Cluster) ->
           f"{len(killed)} processes: {', '.join(killed)}")
     print(f"first build ({first_s:.1f} s), exit {driver.returncode}:\n{out}{err[-1500:]}")
     assert driver.returncode == 1, err[-3000:]
+    assert victim in TO_BUILD, victim
     others = [u.key for u in suite.units() if u.key != victim]
-    assert f"{len(others)} built, 0 skipped (already complete), 1 failed" in out
+    assert f"{len(TO_BUILD) - 1} built, {len(copied)} skipped (already complete), 1 failed" in out
     assert f"FAILED   {victim}:" in out
     store = Store(suite, root)
     assert [u.key for u in suite.units() if unit_complete(store, u)] == others
@@ -329,14 +346,16 @@ def test_build_on_the_cluster_survives_a_killed_worker_node(cluster: Cluster) ->
 # ------------------------------------------------------------------------------------------ run
 
 
-def test_run_on_the_cluster_survives_a_killed_worker_node_and_matches_local(cluster: Cluster) -> None:
+def test_run_on_the_cluster_survives_a_killed_worker_node_and_matches_local(cluster: Cluster, built_tiny: Any) -> None:
     from fsbench.builder import unit_complete
     from fsbench.store import Store
     from fsbench.suite import get_suite
 
     suite = get_suite(SUITE)
     root = cluster.base / "store"
-    if not all(unit_complete(Store(suite, root), u) for u in suite.units()):  # built by the build test, unless run alone
+    if not root.exists():  # run alone: the session's built tiny
+        seed_store(built_tiny, root)
+    if not all(unit_complete(Store(suite, root), u) for u in suite.units()):  # left incomplete by a failed build test
         build = fsbench(cluster, "data", "build", "--suite", SUITE, "--backend", "ray", "--address", cluster.address,
                         "--root", str(root), "--no-progress")
         assert build.returncode == 0, build.stdout + build.stderr[-3000:]
