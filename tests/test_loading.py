@@ -65,11 +65,13 @@ def test_a_corrupt_file_is_the_cli_error(imported: dict[str, np.ndarray], tmp_pa
 
 def test_shipped_trajectories_are_regenerated_from_the_policy_and_verified(tmp_path: Path,
                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    """``mini``'s policies ship without rollouts: the first load regenerates them (100 x 1000 steps, ~30 s
-    on one core) and the builder checks them against the shipped sha256."""
+    """``mini``'s policies ship without rollouts: the first load regenerates them (100 x 1000 steps) and
+    the builder checks them against the shipped sha256. A HalfCheetah unit: its steps are the cheapest
+    (~15 s on one core), and the CI gate already regenerates the Hopper ones, in another home."""
     monkeypatch.setenv("FSBENCH_HOME", str(tmp_path / "home"))
     store = Store(get_suite("mini"))
-    unit = get_suite("mini").unit("Hopper/massinc-200-torsogeom")
+    unit = get_suite("mini").unit("HalfCheetah/massinc-200-bthigh")
     assert store.rollouts_pending(unit)
-    traj = fsbench.load_trajectories("mini", "Hopper/massinc-200-torsogeom")
-    assert traj.obs.shape == (100, 1000, 11) and not store.rollouts_pending(unit)
+    traj = fsbench.load_trajectories("mini", "HalfCheetah/massinc-200-bthigh")
+    assert traj.obs.shape == (100, 1000, 17) and not store.rollouts_pending(unit)
+    assert store.manifest(unit)["rollouts"]["regenerated"]["matches_reference"] is True
