@@ -52,9 +52,8 @@ def main() -> None:
                 losses[mode] = {c.key: c.query_loss for c in store.cells()}
             print(f"batching {mode:>3}: {summary['ok']} cells ok, {summary['error']} failed, "
                   f"{walls[mode]:6.1f} s wall ({args.workers} worker(s), load avg before {load:.2f})", flush=True)
-    same = losses.get("on") == losses.get("off")
-    print(f"stored query losses identical: {same}")
-    if "on" in walls and "off" in walls:
+    if "on" in walls and "off" in walls:  # with one mode there is nothing to compare
+        print(f"stored query losses identical: {losses['on'] == losses['off']}")
         print(f"speed-up (off / on): {walls['off'] / walls['on']:.2f}x")
 
 
