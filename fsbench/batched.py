@@ -225,7 +225,7 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
         step_schedule(sched)
     with torch.no_grad():
         stack.write_back(nets)
-    per_task = (losses / max(used, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / n
+    per_task = (losses / max(used, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / samples used
     for net in nets:
         net.eval()
     return [FitResult([float(v) for v in per_task[i]], list(lrs), steps) for i in range(b)]

@@ -670,7 +670,6 @@ def write_splits(suite: Suite, root: str | Path) -> dict[str, Any]:
     return manifest
 
 
-
 def _read_json(path: Path, limit: int) -> Any:
     """The JSON in ``path`` (a regular file of at most ``limit`` bytes), None if it does not exist; a
     DataError naming the file if it cannot be read or parsed."""
@@ -680,6 +679,7 @@ def _read_json(path: Path, limit: int) -> Any:
         return json.loads(read_regular(path, limit))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path.name} is not valid JSON ({exc})", path) from exc
+
 
 def read_splits(suite: Suite, root: str | Path) -> dict[str, Any] | None:
     """The ``splits.json`` of an imported suite (None if it has none); DataError if it is not valid JSON."""

@@ -25,6 +25,7 @@ from fsbench.stats import (
     LEVEL_TRAJECTORIES,
     LOWER_IS_BETTER,
     OVERALL,
+    TRAJECTORY_METRICS,
     Bootstrap,
     ClaimResult,
     Estimate,
@@ -352,8 +353,7 @@ def render_report(boot: Bootstrap, estimates: Sequence[Estimate], claims: Sequen
     parts = ["# fsbench report", GENERATED_NOTE.replace("fsbench leaderboard", "fsbench report")]
     if header:
         parts.append("\n".join(f"- {line}" for line in header))
-    # returns are one mean per cell (its reward blocks are not stored one by one): always seed-level
-    levels = {e.level for e in estimates if "return" not in e.metric and "reward" not in e.metric}
+    levels = {e.level for e in estimates if e.metric in TRAJECTORY_METRICS}  # returns are always seed-level
     resampling = ("Intervals: 95 % percentile bootstrap, variants fixed (strata), seeds resampled within each "
                   "variant and query trajectories within each drawn cell, paired across methods "
                   f"({boot.reps} replicates, seed {boot.seed}; see `fsbench/stats.py`); returns, one mean per "

@@ -743,7 +743,22 @@ def plan_run(config: RunConfig, state: _RunState | None = None, progress: bool =
     # The data this run reads (not the whole suite): a suite that grows, or a run restricted with
     # --envs/--variants, keeps the hash (and the pretraining cache) of the units it actually uses.
     return RunPlan(suite, store, methods, {n: f"{e.distribution} {e.version}" for n, e in entries.items()}, jobs, units,
-                   dataset_identity(store, units), {j: store.dataset_hash(units_of(suite, [j])) for j in jobs})
+                   dataset_identity(store, units), _job_data(store, jobs))
+
+
+def _job_data(store: Store, jobs: list[PretrainJob]) -> dict[PretrainJob, str]:
+    """:attr:`RunPlan.job_data`: each job's data hash, computed once per distinct set of units (the jobs
+    of one env and fold share it across methods and seeds), so each manifest is read a few times, not
+    once per job."""
+    by_units: dict[tuple[str, ...], str] = {}
+    out = {}
+    for job in jobs:
+        units = units_of(store.suite, [job])
+        key = tuple(u.key for u in units)
+        if key not in by_units:
+            by_units[key] = store.dataset_hash(units)
+        out[job] = by_units[key]
+    return out
 
 
 def run_record(name: str, config: dict[str, Any], config_hash: str, suite: str, manifest_hash: str, plugin: str,

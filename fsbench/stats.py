@@ -59,6 +59,8 @@ OVERALL = "overall"
 
 Metric = Literal["query_loss", "normalized_query_loss", "normalized_return", "normalized_reward"]
 METRICS: tuple[str, ...] = ("query_loss", "normalized_query_loss", "normalized_return", "normalized_reward")
+TRAJECTORY_METRICS: tuple[str, ...] = ("query_loss", "normalized_query_loss")
+"""The metrics with one value per query trajectory (:func:`_channels`); returns are one mean per cell."""
 LOWER_IS_BETTER: dict[str, bool] = {
     "query_loss": True, "normalized_query_loss": True, "zero_action_loss": True, "adapt_time_s": True,
     "reward": False, "target_reward": False, "random_reward": False, "normalized_reward": False,
@@ -672,7 +674,8 @@ def decide_claims(boot: Bootstrap, claims: Sequence[ClaimSpec] = PAPER_CLAIMS) -
 
 
 __all__ = [
-    "CONFIDENCE", "DEFAULT_REPS", "DEFAULT_SEED", "LOWER_IS_BETTER", "OVERALL", "PAPER_CLAIMS", "Bootstrap",
+    "CONFIDENCE", "DEFAULT_REPS", "DEFAULT_SEED", "LOWER_IS_BETTER", "OVERALL", "PAPER_CLAIMS", "TRAJECTORY_METRICS",
+    "Bootstrap",
     "ClaimResult", "ClaimSpec", "Comparison", "Contrast", "Estimate", "compare_sources", "decide_claim",
     "decide_claims", "iqm", "iqm_weights", "labelled", "mean", "percentile_interval", "probability_of_improvement",
     "regressed", "relation_verdict", "stratified_bootstrap",

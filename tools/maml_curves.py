@@ -46,14 +46,17 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
         raise SystemExit(desc.error)
     methods = {"maml": (True, desc.config_hash)}
     root = data_home() / "pretrained" / suite.name / "maml"
-    pieces = {env: [None, (env,)] for env in suite.envs}  # the whole suite in one run, or this env alone
+
+    def run_hash(envs: tuple[str, ...] | None) -> str:  # the older whole-run names
+        config = RunConfig(methods=("maml",), suite=suite_name, seeds=seeds, envs=envs)
+        return store.dataset_hash(units_of(suite, plan(suite, config, methods)))
+
+    whole = run_hash(None)
+    older = {env: [whole, run_hash((env,))] for env in suite.envs}  # the suite in one run, or this env alone
     out = []
     for job in plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), methods):
-        paths = [root / f"{job.cache_name(store.dataset_hash(units_of(suite, [job])), device)}.pkl"]
-        for envs in pieces[job.env]:
-            units = units_of(suite, plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds, envs=envs),
-                                         methods))
-            paths.append(root / f"{job.cache_name(store.dataset_hash(units), device)}.pkl")
+        hashes = [store.dataset_hash(units_of(suite, [job])), *older[job.env]]
+        paths = [root / f"{job.cache_name(h, device)}.pkl" for h in hashes]
         path = next((p for p in paths if pretrain_cache.usable(p, name="maml", config_hash=desc.config_hash)), None)
         if path is None:
             print(f"missing: {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
