@@ -398,7 +398,8 @@ def test_snooping_methods_get_integrity_errors(built_tiny: Any, tmp_path: Path,
 
 STOP_METHODS, STOP_SHOTS = ("finetune", "spy"), (0, 1, 2)
 """The grid the stop tests interrupt: finetune (fast) and spy (slowed down by ``FSBENCH_SPY_SLEEP``)
-on every tiny variant, 24 cells in 8 evaluation tasks (each of the spy's takes 2 adapts x the sleep)."""
+on every tiny variant, 24 cells in 8 evaluation tasks (every cell is one adapt, 0-shot included, and
+each of the spy's sleeps; measured stops kept 12, then 15, then 18 cells)."""
 
 
 def _stoppable_args(root: Path, results: Path) -> list[str]:
@@ -439,7 +440,10 @@ def test_stopped_runs_keep_their_cells_and_resume_to_the_uninterrupted_store(bui
 
     results = tmp_path / "stopped.sqlite"
     args = _stoppable_args(built_tiny.root, results)
-    env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="3")  # long enough that every stop lands mid-way, batched cells too
+    # The spy's adapts sleep 2 s each and take turns across the two workers, so two spy tasks finish
+    # at least 2 s apart and each stop lands between two of them (a fast machine once finished the
+    # last two tasks together, in parallel, before the SIGKILL landed).
+    env = subprocess_env(tmp_path, FSBENCH_SPY_SLEEP="2", FSBENCH_SPY_LOCK=str(tmp_path / "spy.lock"))
     resume = f"Resume with: fsbench {' '.join(args)}  (finished cells are skipped)"
     done = 0
     for sig, group, name in ((signal.SIGINT, True, "ctrl-c"), (signal.SIGTERM, False, "sigterm")):

@@ -4,11 +4,15 @@ It imports nothing from fsbench. When ``FSBENCH_SPY_DIR`` is set, every ``pretra
 writes one JSON file there (one file per event, so concurrent workers never share a file), and every
 ``adapt`` also pickles the :class:`~fsbench.method.Support` it got, so a test can search it for
 anything that identifies the task. ``FSBENCH_SPY_SLEEP`` (seconds) slows ``adapt`` down, for tests
-that interrupt a run. Neither variable is part of the config, so they do not change the config hash.
+that interrupt a run; with ``FSBENCH_SPY_LOCK`` (a file path) too, the slow adapts of all workers take
+turns (an exclusive ``flock`` around the sleep), so no two tasks finish at the same moment and a test
+can stop a run between two of them. None of these variables is part of the config, so they do not
+change the config hash.
 """
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -43,6 +47,20 @@ def _write(kind: str, record: dict[str, Any], extra: bytes | None = None) -> Non
         record["pickle"] = f"{name}.pkl"
     (path / f".{name}.tmp").write_text(json.dumps(record))
     os.replace(path / f".{name}.tmp", path / f"{name}.json")
+
+
+def _sleep(seconds: float, lock: str | None) -> None:
+    """Sleep, holding the exclusive lock on the file ``lock`` if one is given (released on exit, and by
+    the kernel if the process is killed)."""
+    if not lock:
+        time.sleep(seconds)
+        return
+    with open(lock, "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            time.sleep(seconds)
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 class Spy:
@@ -83,7 +101,7 @@ class Spy:
         self.history.append(support.shots)
         delay = float(os.environ.get("FSBENCH_SPY_SLEEP") or 0)
         if delay:
-            time.sleep(delay)
+            _sleep(delay, os.environ.get("FSBENCH_SPY_LOCK"))
         _write("adapt", record, pickle.dumps(support))
 
     def predict(self, obs: np.ndarray) -> np.ndarray:
