@@ -111,10 +111,11 @@ class TaskSampler:
         support = draw.order[b, (generator.random((len(b), support_samples)) * k).astype(np.int64)]
         query = draw.order[b, k + (generator.random((len(b), query_samples)) * (n - k)).astype(np.int64)]
         out = []
+        obs, actions = self.obs.view(-1, self.obs.shape[-1]), self.actions.view(-1, self.actions.shape[-1])
         for traj in (support, query):
-            t = torch.as_tensor(traj, device=self.obs.device)
-            s = torch.as_tensor(generator.integers(self.steps, size=traj.shape), device=self.obs.device)
-            out += [self.obs[t, s], self.actions[t, s]]
+            rows = traj * self.steps + generator.integers(self.steps, size=traj.shape)  # (trajectory, step) -> row
+            flat = torch.as_tensor(rows.reshape(-1), device=self.obs.device)
+            out += [obs.index_select(0, flat).view(*traj.shape, -1), actions.index_select(0, flat).view(*traj.shape, -1)]
         return out[0], out[1], out[2], out[3]
 
     def sample(self, batch: int, generator: np.random.Generator) -> TaskBatch:
@@ -194,10 +195,6 @@ def _buf(ws: Workspace | None, key: str, shape: Sequence[int], like: torch.Tenso
     return torch.empty(tuple(shape), dtype=like.dtype, device=like.device) if ws is None else ws.get(key, shape, like)
 
 
-THIN = 32
-"""Layers with fewer outputs than this (the head: 3-6 actions) keep per-task weights (see :class:`_Adapted`)."""
-
-
 class _Adapted:
     """One Linear layer's per-task weights after inner steps.
 
@@ -206,20 +203,37 @@ class _Adapted:
     ``dz W' = dz w - lr sum_j (dz dz_j^T) h_j``, so the big products stay single matmuls over all
     tasks' rows, the per-task ones have inner size S (efficient ``bmm``s), and no per-task
     ``(B, 256, 256)`` weight is written (that write alone, 26 MB, cost more than the matmuls it
-    replaces). A thin layer (fewer than :data:`THIN` outputs: the head) is materialised per task,
-    ``(B, out, in)`` with one ``baddbmm``, which is cheaper there.
+    replaces). A layer whose per-task weight is small against those corrections is materialised per
+    task instead, ``(B, out, in)`` with one ``baddbmm`` (:meth:`per_task_is_cheaper`): the head
+    (3-6 outputs) and the first layer (11-17 inputs), where ``(h h_j^T) dz_j`` costs ~3x the
+    multiply-adds of ``h (h_j^T dz_j)``.
     """
 
     def __init__(self, w: torch.Tensor, b: torch.Tensor, lr: float, index: int, ws: Workspace | None):
         self.w, self.b, self.lr, self.index, self.ws = w, b, lr, index, ws  # b: (out,) then (B, out)
-        self.thin = w.shape[0] < THIN
         self.factors: list[tuple[torch.Tensor, torch.Tensor]] = []  # (h_j (B, S, in), dz_j (B, S, out))
+
+    def per_task_is_cheaper(self, samples: int) -> bool:
+        """Whether per-task weights cost fewer multiply-adds than low-rank factors of ``samples`` rows.
+
+        Per task and per inner step, with as many rows ``N = S`` pushed through the adapted layer as were
+        in the support: the factors cost ``S N (in + out)`` per pass, a per-task weight ``S in out`` to
+        build and ``N in out`` per pass. The first layer makes one pass (forward; no gradient flows to
+        the observations), the others two (forward and backward).
+        """
+        out, inp = self.w.shape[-2], self.w.shape[-1]
+        passes = 1 if self.index == 0 else 2
+        return inp * out * (1 + passes) < passes * samples * (inp + out)
 
     def step(self, h: torch.Tensor, dz: torch.Tensor) -> None:
         """Apply one inner SGD step with per-task gradient ``dz^T h`` (weight) and ``sum dz`` (bias)."""
         self.b = self.b - self.lr * dz.sum(1)
-        if self.thin:
-            self.w = torch.baddbmm(self.w, dz.transpose(1, 2), h, alpha=-self.lr)
+        if self.w.dim() == 3 or (not self.factors and self.per_task_is_cheaper(h.shape[1])):
+            if self.w.shape[-1] < self.w.shape[-2]:  # few inputs: build W'^T (B, in, out), the wide side as columns
+                wt = torch.baddbmm(self.w.transpose(-2, -1), h.transpose(1, 2), dz, alpha=-self.lr)
+                self.w = wt.transpose(1, 2)  # (B, out, in) view; forward multiplies by the contiguous W'^T
+            else:
+                self.w = torch.baddbmm(self.w, dz.transpose(1, 2), h, alpha=-self.lr)
         else:
             self.factors.append((h, dz))
 
@@ -298,7 +312,7 @@ def stacked_meta_gradient(weights: list[torch.Tensor], biases: list[torch.Tensor
 
     ``weights``/``biases`` are the Linear layers' tensors (:meth:`PolicyNetwork.linear_layers` order).
     Each inner step keeps the per-task adapted weights as low-rank corrections of the shared ones
-    (:class:`_Adapted`; the thin head per task), so every large product is one matmul over all tasks' rows; the meta-gradient,
+    (:class:`_Adapted`; the head and first layer per task), so every large product is one matmul over all tasks' rows; the meta-gradient,
     a mean over tasks, is one matmul over all query rows per layer (``h^T dz / B``), never per task.
     Returns the meta-gradients of the weights and biases (fresh tensors) and each task's
     post-adaptation query loss ``(B,)``. ``workspace`` (:class:`Workspace`) reuses the activation buffers.
