@@ -147,11 +147,19 @@ def _pyplot() -> Any:
     return plt
 
 
+def plt_rc(params: dict[str, Any]) -> Any:
+    """matplotlib's ``rc_context`` with ``params``."""
+    import matplotlib
+
+    return matplotlib.rc_context(params)
+
+
 def _save(fig: Any, out: Path, name: str) -> list[Path]:
     paths = []
     for fmt in FIGURE_FORMATS:
         path = out / f"{name}.{fmt}"
-        fig.savefig(path, format=fmt, dpi=120, bbox_inches="tight", metadata={"Date": None} if fmt == "svg" else None)
+        with plt_rc({"svg.hashsalt": "fsbench"}):  # fixed clip-path ids: the same figure gives the same bytes
+            fig.savefig(path, format=fmt, dpi=120, bbox_inches="tight", metadata={"Date": None} if fmt == "svg" else None)
         paths.append(path)
     return paths
 
@@ -306,6 +314,10 @@ def write_figures(boot: Bootstrap, out: Path) -> tuple[list[Path], dict[str, Any
 # ------------------------------------------------------------------------------------------ report.md
 
 
+_COUNTED = {"holds": "hold", "does not hold": "do not hold", "undecided": "undecided", "not measured": "not measured"}
+"""A verdict as the summary line counts it, for more than one claim ("10 hold, 1 does not hold")."""
+
+
 def _verdict_line(result: ClaimResult) -> list[str]:
     shown = []
     for r in result.contrasts:
@@ -332,7 +344,7 @@ def findings_section(results: Sequence[ClaimResult], reps: int, seed: int) -> st
             "A claim holds when every contrast holds, does not hold when any contrast contradicts it, and is "
             "undecided otherwise (the CI straddles the line at this sample size). Per-env claims are decided in "
             "every env. The contrasts shown are the ones that did not hold (all of them when the claim holds).\n\n"
-            + ", ".join(f"{n} {v}" for v, n in counts.items()) + ".")
+            + ", ".join(f"{n} {_COUNTED[v] if n != 1 else v}" for v, n in counts.items()) + ".")
     body = [_verdict_line(r) for r in results]
     table = tabulate(body, headers=["claim", "the paper says", "relation", "measured (ratio A/B [95 % CI])", "verdict"],
                      tablefmt="github", disable_numparse=True)
