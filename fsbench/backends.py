@@ -179,9 +179,32 @@ def _die_with_parent(parent: int) -> None:
     threading.Thread(target=watch, name="fsbench-parent-watch", daemon=True).start()
 
 
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+"""Environment variables that size the BLAS / OpenMP thread pools of libraries loaded after a worker starts."""
+
+
+def one_thread_per_worker() -> None:
+    """Give this worker process's BLAS and OpenMP libraries one thread each.
+
+    Workers run one task per core side by side, and NumPy's OpenBLAS otherwise starts a thread per
+    core in every one of them: the policy forward pass of every rollout (float64 NumPy, see
+    :func:`fsbench.policy.reproducible_actor`) then has 2 workers x 2 threads spinning on 2 cores.
+    Measured on this project's 2-core machine: regenerating 2 Hopper units' rollouts on 2 workers took
+    44.2 s, against 19.2 s for one unit on one worker; limited to one thread, 19.9 s. The libraries
+    already loaded (NumPy imports with fsbench) are limited with ``threadpoolctl``; the environment
+    variables cover the ones a task loads later. Torch's own pool is set per task
+    (:func:`fsbench.runner.worker_torch_settings`). An explicit setting of the variables is kept."""
+    from threadpoolctl import threadpool_limits
+
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ.setdefault(name, "1")
+    threadpool_limits(limits=1)
+
+
 def _worker_main(conn: Any, parent: int) -> None:
     """A worker's loop: receive ``(fn, args)``, run it, send ``("ok", result)`` or ``("error", text)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole terminal group: the driver decides
+    one_thread_per_worker()
     if hasattr(os, "setpgrp"):
         os.setpgrp()  # a group of its own, so the driver can kill whatever the task started with it
     _die_with_parent(parent)
@@ -421,9 +444,15 @@ def _ray_session(workers: int, address: str | None) -> Iterator[Any]:
             ray.shutdown()
 
 
+def _one_thread_task(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a Ray worker, after :func:`one_thread_per_worker` (as a local worker runs it)."""
+    one_thread_per_worker()
+    return fn(*args)
+
+
 def _ray_map(ray: Any, fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]], in_flight: int, poll: Poll,
              on_done: OnDone, timeout: float | None) -> tuple[list[Any], dict[int, str]]:
-    remote = ray.remote(num_cpus=1, max_retries=0)(fn)
+    remote = ray.remote(num_cpus=1, max_retries=0)(_one_thread_task)
     out = _Outcomes(on_done, poll)
     queue = deque(range(len(tasks)))
     pending: dict[Any, tuple[int, float]] = {}
@@ -431,7 +460,7 @@ def _ray_map(ray: Any, fn: Callable[..., Any], tasks: Sequence[tuple[Any, ...]],
         while queue or pending:
             while queue and len(pending) < in_flight:
                 i = queue.popleft()
-                pending[remote.remote(*tasks[i])] = (i, time.monotonic())
+                pending[remote.remote(fn, *tasks[i])] = (i, time.monotonic())
             done, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
             for ref in done:
                 i, _ = pending.pop(ref)

@@ -136,11 +136,14 @@ def test_ray_backend_builds_the_same_units(built_tiny, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     suite = get_suite("tiny")
     root = tmp_path / "ray"
-    report = build(suite, backend="ray", workers=2, root=root, progress=False)
-    assert report.failed == {} and sorted(report.built) == sorted(TINY_KEYS)
+    # Two of the five units (the base and a variant, one per Ray worker): every unit trains the same
+    # code, and the local build of all five is built_tiny's (test_ray_cluster builds on a real cluster).
+    keys = ["Hopper/base", "Hopper/massinc-200-torsogeom"]
+    report = build(suite, units=[suite.unit(k) for k in keys], backend="ray", workers=2, root=root, progress=False)
+    assert report.failed == {} and sorted(report.built) == sorted(keys)
     ray_store, local_store = Store(suite, root), Store(suite, built_tiny.root)
-    assert ray_store.verify() == []
-    for unit in suite.units():
+    assert ray_store.verify([suite.unit(k) for k in keys]) == []
+    for unit in map(suite.unit, keys):
         assert unit_complete(ray_store, unit)
         a, b = ray_store.manifest(unit), local_store.manifest(unit)
         # SAC on CPU, one thread, same seed: the trained actor is bit-identical across backends, and so

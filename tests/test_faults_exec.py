@@ -154,6 +154,11 @@ def _task(kind: str, arg: Any = None) -> Any:
         time.sleep(600)
     if kind == "raise":
         raise ValueError("boom")
+    if kind == "threads":  # the BLAS / OpenMP pools loaded in this worker, and their sizes
+        import numpy  # noqa: F401 - loaded with fsbench already; named so the check cannot pass on an empty list
+        from threadpoolctl import threadpool_info
+
+        return [(p["internal_api"], p["num_threads"]) for p in threadpool_info()]
     return arg * 2
 
 
@@ -170,6 +175,18 @@ def test_the_pool_attributes_each_death_and_hang_to_its_own_task() -> None:
     assert results == [2, 4, 6, 8] and sorted(seen) == list(range(len(tasks)))
     assert failed == {1: DIED_EXIT_3, 3: "worker process died (killed by signal 11 (SIGSEGV)) while running this task",
                       5: "timed out after 4 s (its worker process was killed)", 6: "ValueError: boom"}
+
+
+def test_pool_workers_run_one_blas_thread_each() -> None:
+    """Every worker's BLAS / OpenMP pools have one thread (:func:`fsbench.backends.one_thread_per_worker`):
+    with NumPy's default of one OpenBLAS thread per core, two workers' rollouts ran 2.3x slower than one's."""
+    from fsbench.backends import run_local
+
+    results, failed = run_local(_task, [("threads",), ("threads",)], workers=2)
+    assert failed == {}
+    for pools in results:
+        assert any(api == "openblas" for api, _ in pools), pools  # NumPy's OpenBLAS is loaded and seen
+        assert all(n == 1 for _, n in pools), pools
 
 
 def test_ctrl_c_stops_the_pool_at_once(tmp_path: Path) -> None:
