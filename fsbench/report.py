@@ -147,20 +147,15 @@ def _pyplot() -> Any:
     return plt
 
 
-def plt_rc(params: dict[str, Any]) -> Any:
-    """matplotlib's ``rc_context`` with ``params``."""
+def _save(fig: Any, out: Path, name: str) -> list[Path]:
     import matplotlib
 
-    return matplotlib.rc_context(params)
-
-
-def _save(fig: Any, out: Path, name: str) -> list[Path]:
     paths = []
-    for fmt in FIGURE_FORMATS:
-        path = out / f"{name}.{fmt}"
-        with plt_rc({"svg.hashsalt": "fsbench"}):  # fixed clip-path ids: the same figure gives the same bytes
+    with matplotlib.rc_context({"svg.hashsalt": "fsbench"}):  # fixed clip-path ids: the same figure, the same bytes
+        for fmt in FIGURE_FORMATS:
+            path = out / f"{name}.{fmt}"
             fig.savefig(path, format=fmt, dpi=120, bbox_inches="tight", metadata={"Date": None} if fmt == "svg" else None)
-        paths.append(path)
+            paths.append(path)
     return paths
 
 
