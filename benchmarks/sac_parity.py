@@ -111,27 +111,56 @@ TRAINERS = ("sb3", "batched")
 
 
 def table(out: Path) -> str:
-    """A markdown table: mean ± std over seeds of the evaluation return, per unit, trainer and step."""
-    import numpy as np
-
-    runs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    """A markdown table per unit: mean ± std (ddof 1) over seeds of the evaluation return, per trainer
+    and step, and of each seed's mean over all its checkpoints (one number per run, less noisy than any
+    single checkpoint); then the gap between the trainers in pooled seed standard deviations
+    (:func:`spread_gap`)."""
+    runs: dict[str, dict[str, list[dict[str, Any]]]] = {}
     for f in sorted(out.glob("*.json")):
         r = json.loads(f.read_text())
-        runs.setdefault((r["unit"], r["trainer"]), []).append(r)
-    lines = []
-    for unit in sorted({u for u, _ in runs}):
-        steps = sorted({p["steps"] for (u, _), rs in runs.items() if u == unit for r in rs for p in r["curve"]})
-        lines += [f"\n### {unit}\n", "| trainer | seeds | " + " | ".join(f"{s // 1000}k" for s in steps) + " |",
-                  "|---|---|" + "---|" * len(steps)]
-        for (u, trainer), rs in sorted(runs.items()):
-            if u != unit:
-                continue
-            cells = []
-            for s in steps:
-                vals = [p["return"] for r in rs for p in r["curve"] if p["steps"] == s]
-                cells.append(f"{np.mean(vals):.0f} ± {np.std(vals):.0f}" if vals else "")
-            lines.append(f"| {trainer} | {','.join(str(r['seed']) for r in rs)} | " + " | ".join(cells) + " |")
+        runs.setdefault(r["unit"], {}).setdefault(r["trainer"], []).append(r)
+    return "\n".join(_unit_table(unit, runs[unit]) for unit in sorted(runs))
+
+
+def _unit_table(unit: str, by_trainer: dict[str, list[dict[str, Any]]]) -> str:
+    import numpy as np
+
+    steps = sorted({p["steps"] for rs in by_trainer.values() for r in rs for p in r["curve"]})
+
+    def column(r: dict[str, Any], step: int | None) -> float | None:
+        """The return at ``step``, or (``None``) the mean over checkpoints of a finished run."""
+        returns = {p["steps"]: p["return"] for p in r["curve"]}
+        if step is None:
+            return float(np.mean(list(returns.values()))) if len(returns) == len(steps) else None
+        return returns.get(step)
+
+    columns: list[int | None] = [*steps, None]
+
+    def values(trainer: str, step: int | None) -> list[float]:
+        return [v for r in by_trainer.get(trainer, []) if (v := column(r, step)) is not None]
+
+    lines = [f"\n### {unit}\n", "| trainer | seeds | " + " | ".join(f"{s // 1000}k" for s in steps)
+             + " | mean over checkpoints |", "|---|---|" + "---|" * len(columns)]
+    for trainer in sorted(by_trainer):
+        cells = [f"{np.mean(v):.0f} ± {np.std(v, ddof=1) if len(v) > 1 else 0:.0f}" if (v := values(trainer, c)) else ""
+                 for c in columns]
+        lines.append(f"| {trainer} | {','.join(str(r['seed']) for r in by_trainer[trainer])} | " + " | ".join(cells) + " |")
+    gaps = [spread_gap(values("sb3", c), values("batched", c)) for c in columns]
+    if any(g is not None for g in gaps):
+        lines.append("| gap (batched - sb3) / pooled std | | " + " | ".join("" if g is None else f"{g:+.2f}" for g in gaps) + " |")
     return "\n".join(lines)
+
+
+def spread_gap(a: list[float], b: list[float]) -> float | None:
+    """``(mean(b) - mean(a)) / s`` with ``s`` the pooled seed standard deviation (ddof 1), or None when
+    either side has fewer than 2 seeds. Parity (issue #13: "agree within the seed spread") is read as
+    ``|gap| < 2`` at every checkpoint: the trainers' means differ by less than two seed standard deviations."""
+    import numpy as np
+
+    if len(a) < 2 or len(b) < 2:
+        return None
+    pooled = np.sqrt(((len(a) - 1) * np.var(a, ddof=1) + (len(b) - 1) * np.var(b, ddof=1)) / (len(a) + len(b) - 2))
+    return float((np.mean(b) - np.mean(a)) / pooled) if pooled > 0 else float("inf")
 
 
 def main() -> None:
