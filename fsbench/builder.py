@@ -254,10 +254,17 @@ def _batched_model(suite: Suite, unit: Unit, store: Store, manifest: dict[str, A
                   load_file(str(final / "agent.safetensors")), info["n_updates"], info["total_timesteps"])
 
 
-def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
-    """The units whose policy is missing, one group per env (each is one batched training task), the
-    costliest first."""
-    groups: dict[str, list[Unit]] = {}
+def _batched_groups(store: Store, todo: list[Unit], workers: int = 1) -> list[list[Unit]]:
+    """The units whose policy is missing, in groups that are each one batched training task, the
+    costliest (agents x steps) first.
+
+    One group per env, except that (1) a group with a checkpoint keeps its members, since its
+    checkpoint is named by them (a rerun with another ``workers`` resumes it instead of starting over),
+    and (2) while there are fewer groups than ``workers``, the costliest new group of two or more
+    agents is halved, so that one env's agents fill every worker (e.g. mini's 9 HalfCheetah
+    training-only targets on 2 cores: 5 + 4 agents). An agent's result does not depend on its group:
+    each has its own seed, networks, buffer and RNG streams (``tests/test_sac_batched.py``)."""
+    missing: list[Unit] = []
     for u in todo:
         try:
             m = store.manifest(u)
@@ -267,18 +274,42 @@ def _batched_groups(store: Store, todo: list[Unit]) -> list[list[Unit]]:
             continue
         if m and policy_intact(store, u, m):
             continue
-        groups.setdefault(u.env, []).append(u)
-    # the longest group first (agents x steps), so the others fill the remaining workers around it
-    return sorted(groups.values(), key=lambda g: -len(g) * store.suite.sac.steps_for(g[0].env))
+        missing.append(u)
+    by_key = {u.key: u for u in missing}
+    resumed: list[list[Unit]] = []
+    for u in missing:  # a group's checkpoint lives in its first unit's work dir
+        for ptr in sorted(store.work_dir(u).glob("ckpt-batched-group-*/checkpoint.json")):
+            try:
+                keys = json.loads(ptr.read_text()).get("keys", [])
+            except (OSError, ValueError):
+                continue
+            if keys and keys[0] == u.key and all(k in by_key for k in keys):
+                resumed.append([by_key.pop(k) for k in keys])
+                break
+    fresh: dict[str, list[Unit]] = {}
+    for u in missing:
+        if u.key in by_key:
+            fresh.setdefault(u.env, []).append(u)
+
+    def cost(g: list[Unit]) -> int:
+        return len(g) * store.suite.sac.steps_for(g[0].env)
+
+    new = list(fresh.values())
+    while len(resumed) + len(new) < workers and any(len(g) > 1 for g in new):
+        g = max((g for g in new if len(g) > 1), key=cost)
+        half = (len(g) + 1) // 2
+        new[new.index(g):new.index(g) + 1] = [g[:half], g[half:]]
+    # the longest group first, so the others fill the remaining workers around it
+    return sorted(resumed + new, key=lambda g: -cost(g))
 
 
 def _train_batched_groups(store: Store, todo: list[Unit], map_units: Callable[..., Any], root_arg: str,
-                          shipped_arg: str | None, device: str, progress: bool) -> dict[str, str]:
+                          shipped_arg: str | None, device: str, progress: bool, workers: int = 1) -> dict[str, str]:
     """Run :func:`train_batched` for every env's group of ``todo``; returns ``{unit: error}`` of failed groups
     (their units are trained alone by :func:`build_unit`, whose error the build then reports)."""
     from fsbench.backends import Interrupted
 
-    groups = _batched_groups(store, todo)
+    groups = _batched_groups(store, todo, workers)
     failed: dict[str, str] = {}
 
     def on_done(i: int, result: dict[str, dict[str, bytes]] | None, error: str | None) -> None:
@@ -648,7 +679,8 @@ def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str |
             with executor(backend, min(workers, len(todo)), address) as map_units:
                 batched = [u for u in todo if suite.sac.trainer_for(u) == "batched"]
                 if batched:  # a failed group's units retrain alone below and report
-                    _train_batched_groups(store, batched, map_units, root_arg, shipped_arg, device, progress)
+                    _train_batched_groups(store, batched, map_units, root_arg, shipped_arg, device, progress,
+                                          min(workers, len(todo)))
                 map_units(build_unit, [(suite.name, u.key, root_arg, shipped_arg) for u in todo],
                           _poller(store, todo, progress), on_done)
         except KeyboardInterrupt as exc:

@@ -208,3 +208,28 @@ def test_a_fold_whose_pool_grew_is_recomputed(built_withtrain: Path, tmp_path: P
     with ResultsStore(results, create=False) as store:
         after = {c.key.fold: c.data_hash for c in store.cells()}
     assert after["joint"] == before["joint"] and after["mass"] != before["mass"]
+
+
+def test_batched_groups_fill_the_workers_and_keep_a_checkpointed_group(tmp_path: Path) -> None:
+    """One env's batched agents are split to fill the workers; a group with a checkpoint keeps its members
+    (its checkpoint is named by them), so a rerun with another ``--workers`` resumes it."""
+    from fsbench.builder import _batched_groups
+
+    text = SUITE_TOML.replace('"Hopper/jointdec-25-legjoint"]',
+                              '"Hopper/jointdec-25-legjoint", "Hopper/massinc-300-leggeom"]')
+    root = _suite(tmp_path, text)
+    suite = get_suite("withtrain", root)
+    store = Store(suite, root)
+    train = [u for u in suite.units() if u.role == "training"]
+    keys = [[u.key for u in g] for g in _batched_groups(store, train, workers=1)]
+    assert keys == [[u.key for u in train]]
+    keys = [[u.key for u in g] for g in _batched_groups(store, train, workers=2)]
+    assert keys == [[train[0].key, train[1].key], [train[2].key]]
+    assert len(_batched_groups(store, train, workers=8)) == 3  # never more groups than agents
+    # a checkpointed group of the last two: kept whole at any worker count; the first agent is its own group
+    ckpt = store.work_dir(train[1]) / "ckpt-batched-group-x"
+    ckpt.mkdir(parents=True)
+    (ckpt / "checkpoint.json").write_text(json.dumps({"steps": 100, "keys": [train[1].key, train[2].key]}))
+    for workers in (1, 2, 4):
+        keys = [[u.key for u in g] for g in _batched_groups(store, train, workers=workers)]
+        assert keys == [[train[1].key, train[2].key], [train[0].key]]
