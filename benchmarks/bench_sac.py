@@ -23,6 +23,13 @@ the FLOP ceiling its updates reach (the update's matmul FLOPs, :func:`update_flo
 the whole loop, against a big single-core ``torch.mm`` measured in the same run, times the threads).
 
     python benchmarks/bench_sac.py --steps 600 --batched 1,4,8,16 --batched-steps 600 --skip-builder
+
+``--device cuda`` runs the batched trainer's networks, Adam and replay buffers on the GPU (the envs
+step on the CPU, one after another, as on a CPU); SB3 stays on one CPU core, the baseline. It then
+prints, instead of the CPU FLOP ceiling, the projection the issue asks for: the paper's dataset
+(156 agents x 1e6 steps) at each N's aggregate rate, in GPU-hours.
+
+    python benchmarks/bench_sac.py --steps 300 --skip-builder --batched 16,156 --batched-steps 400 --device cuda
 """
 
 from __future__ import annotations
@@ -93,7 +100,7 @@ def matmul_peak(threads: int, size: int = 2048, repeats: int = 5) -> float:
     return repeats * 2 * size ** 3 / (time.perf_counter() - t0) / 1e9
 
 
-def bench_batched(n: int, steps: int, threads: int) -> float:
+def bench_batched(n: int, steps: int, threads: int, device: str = "cpu") -> float:
     """Env steps/s per agent of ``n`` batched SB3-default SAC agents on Hopper (wall-clock of ``learn``)."""
     import torch
 
@@ -101,9 +108,11 @@ def bench_batched(n: int, steps: int, threads: int) -> float:
     from fsbench.sac import BatchedTrainer, Hyper
 
     torch.set_num_threads(threads)
-    trainer = BatchedTrainer([lambda: make_env("Hopper")] * n, list(range(n)), Hyper(buffer_size=steps))
+    trainer = BatchedTrainer([lambda: make_env("Hopper")] * n, list(range(n)), Hyper(buffer_size=steps), device)
     t0 = time.perf_counter()
     trainer.learn(steps)
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
     return steps / (time.perf_counter() - t0)
 
 
@@ -116,6 +125,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--batched-steps", type=int, default=600, help="env steps per agent of each batched run")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the batched runs")
     ap.add_argument("--skip-builder", action="store_true", help="leave out the build_unit run")
+    ap.add_argument("--device", default="cpu", help="device of the batched runs (cpu, cuda)")
     args = ap.parse_args(argv)
 
     import torch
@@ -132,7 +142,7 @@ def main(argv: list[str] | None = None) -> None:
                 fs.append(bench_fsbench(args.steps, every, Path(tmp)))
             sb.append(bench_sb3(args.steps))
             for n in sizes:
-                batched[n].append(bench_batched(n, args.batched_steps, args.threads))
+                batched[n].append(bench_batched(n, args.batched_steps, args.threads, args.device))
         peak = matmul_peak(1) * args.threads
         torch.set_num_threads(1)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -146,7 +156,16 @@ def main(argv: list[str] | None = None) -> None:
         print(f"  {name:<{width}}  {max(runs):8.1f} env steps/s   runs: " + ", ".join(f"{x:.1f}" for x in runs))
     if fs:
         print(f"  ratio fsbench / SB3: {max(fs) / max(sb):.3f}")
-    if sizes:
+    if sizes and args.device != "cpu":
+        name = torch.cuda.get_device_name() if args.device.startswith("cuda") else args.device
+        print(f"batched trainer on {args.device} ({name}), {args.batched_steps} env steps per agent "
+              f"(envs stepped on the CPU):")
+        print("      N  steps/s per agent  aggregate  x SB3 (1 CPU core)  156 agents x 1e6 steps")
+        for n in sizes:
+            per = max(batched[n])
+            hours = 156 * 1e6 / (per * n) / 3600
+            print(f"  {n:5d}  {per:17.1f}  {per * n:9.1f}  {per * n / max(sb):18.2f}  {hours:8.1f} GPU-hours")
+    elif sizes:
         flops = update_flops(11, 3)
         print(f"batched trainer, {args.batched_steps} env steps per agent, {args.threads} thread(s); matmul peak "
               f"{peak:.0f} GFLOP/s ({args.threads} x single-core torch.mm); update {flops / 1e6:.0f} MFLOP per agent:")
@@ -156,7 +175,6 @@ def main(argv: list[str] | None = None) -> None:
             per = max(batched[n])
             gflops = per * n * learn_frac * flops / 1e9
             print(f"  {n:5d}  {per:17.1f}  {per * n:9.1f}  {per * n / max(sb):5.2f}  {100 * gflops / peak:6.1f} %")
-
 
 if __name__ == "__main__":
     main()
