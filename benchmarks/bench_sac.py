@@ -24,6 +24,15 @@ the whole loop, against a big single-core ``torch.mm`` measured in the same run,
 
     python benchmarks/bench_sac.py --steps 600 --batched 1,4,8,16 --batched-steps 600 --skip-builder
 
+``--update 1,5,8`` times one gradient step of N agents (:meth:`fsbench.sac.BatchedSAC.update`, HalfCheetah's
+17 -> 256 -> 256 -> 12 actor and 23 -> 256 -> 256 -> 1 critics, random batches) in CPU time, four ways
+interleaved, best of ``--repeats`` rounds of 15 updates: the narrow last layer as a plain ``baddbmm``
+(the trainer before 2026-12-20, kept below as ``_mlp_baddbmm``) or as :class:`fsbench.sac.agents._Head`,
+each with glibc's default allocator settings and with :func:`fsbench.sac.trainer.retain_freed_memory`
+(two subprocesses), against a float32 matmul peak measured in CPU time in each subprocess.
+
+    python benchmarks/bench_sac.py --update 1,5,8 --repeats 5
+
 ``--device cuda`` runs the batched trainer's networks, Adam and replay buffers on the GPU (the envs
 step on the CPU, one after another, as on a CPU); SB3 stays on one CPU core, the baseline. It then
 prints, instead of the CPU FLOP ceiling, the projection the issue asks for: the paper's dataset
@@ -116,6 +125,88 @@ def bench_batched(n: int, steps: int, threads: int, device: str = "cpu") -> floa
     return steps / (time.perf_counter() - t0)
 
 
+def _mlp_baddbmm(x: Any, params: Any) -> Any:
+    """The trainer's MLP before :class:`fsbench.sac.agents._Head`: every layer a plain ``baddbmm``."""
+    import torch
+
+    for k in range(0, len(params), 2):
+        x = torch.baddbmm(params[k + 1], x, params[k])
+        if k + 2 < len(params):
+            x = torch.relu(x)
+    return x
+
+
+def update_worker(sizes: list[int], repeats: int, retain: bool) -> dict[str, Any]:
+    """CPU ms per update of N HalfCheetah-sized agents, old and new last layer interleaved (one process)."""
+    import torch
+
+    from fsbench.sac import agents
+    from fsbench.sac.agents import Batch, BatchedSAC
+    from fsbench.sac.trainer import retain_freed_memory
+
+    torch.set_num_threads(1)
+    if retain:
+        retain_freed_memory()
+    a = torch.randn(1024, 1024)
+    b = torch.randn(1024, 1024)
+    a @ b
+    t0 = time.process_time()
+    for _ in range(10):
+        a @ b
+    peak = 10 * 2 * 1024 ** 3 / (time.process_time() - t0) / 1e9
+    new_mlp = agents._mlp
+    out: dict[str, Any] = {"peak": peak, "ms": {}}
+    od, ad, bsz = 17, 6, 256
+    for n in sizes:
+        torch.manual_seed(0)
+        batches = [Batch(torch.randn(n, bsz, od), torch.rand(n, bsz, ad) * 2 - 1, torch.randn(n, bsz, od),
+                         torch.zeros(n, bsz, 1), torch.randn(n, bsz, 1)) for _ in range(4)]
+        noise = [torch.randn(n, bsz, ad) for _ in range(8)]
+        best = {"baddbmm": float("inf"), "head": float("inf")}
+        for _ in range(repeats):
+            for name, mlp in (("baddbmm", _mlp_baddbmm), ("head", new_mlp)):
+                agents._mlp = mlp
+                sac = BatchedSAC(n, od, ad)
+                with torch.no_grad():
+                    for p in sac.actor + sac.critic:
+                        p.normal_(0, 0.05)
+                for i in range(3):
+                    sac.update(batches[i % 4], noise[i % 8], noise[(i + 1) % 8])
+                t0 = time.process_time()
+                for i in range(15):
+                    sac.update(batches[i % 4], noise[i % 8], noise[(i + 1) % 8])
+                best[name] = min(best[name], (time.process_time() - t0) / 15 * 1e3)
+        agents._mlp = new_mlp
+        out["ms"][str(n)] = best
+    return out
+
+
+def bench_update(sizes: list[int], repeats: int) -> None:
+    """Print :func:`update_worker`'s figures with and without :func:`retain_freed_memory` (subprocesses)."""
+    import json
+    import subprocess
+
+    runs = {}
+    for retain in (False, True):
+        cmd = [sys.executable, __file__, "--update-worker", ",".join(map(str, sizes)), "--repeats", str(repeats)]
+        runs[retain] = json.loads(subprocess.run(cmd + (["--retain"] if retain else []), check=True,
+                                                 capture_output=True, text=True).stdout.splitlines()[-1])
+    flops = update_flops(17, 6)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"batched SAC update, HalfCheetah sizes, {flops / 1e6:.0f} MFLOP per agent, CPU time, 1 thread, "
+          f"best of {repeats} x 15 updates; load avg {load:.2f}; matmul peak (CPU time) "
+          f"{runs[False]['peak']:.0f} / {runs[True]['peak']:.0f} GFLOP/s (default / retained allocator)")
+    print("      N  allocator  last layer  ms/update  % of peak  x first row")
+    for n in sizes:
+        base = runs[False]["ms"][str(n)]["baddbmm"]
+        for retain in (False, True):
+            for name in ("baddbmm", "head"):
+                ms = runs[retain]["ms"][str(n)][name]
+                pct = 100 * n * flops / (ms / 1e3) / 1e9 / runs[retain]["peak"]
+                print(f"  {n:5d}  {'retained' if retain else 'default':9s}  {name:10s}  {ms:9.1f}  {pct:8.1f} %  "
+                      f"{base / ms:10.2f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=2000, help="SAC env steps per run (SB3 default learning_starts=100)")
@@ -126,7 +217,18 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the batched runs")
     ap.add_argument("--skip-builder", action="store_true", help="leave out the build_unit run")
     ap.add_argument("--device", default="cpu", help="device of the batched runs (cpu, cuda)")
+    ap.add_argument("--update", default="", help="comma-separated N: time the gradient step alone (see above)")
+    ap.add_argument("--update-worker", default="", help=argparse.SUPPRESS)
+    ap.add_argument("--retain", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.update_worker:
+        import json
+
+        print(json.dumps(update_worker([int(x) for x in args.update_worker.split(",")], args.repeats, args.retain)))
+        return
+    if args.update:
+        bench_update([int(x) for x in args.update.split(",")], args.repeats)
+        return
 
     import torch
 

@@ -30,6 +30,29 @@ from fsbench.errors import FsbenchError
 from fsbench.sac.agents import SB3_SAC_DEFAULTS, Batch, BatchedSAC, Hyper
 
 STATE_TENSORS, STATE_JSON = "state.safetensors", "state.json"
+
+
+def retain_freed_memory() -> bool:
+    """Keep freed memory in this process's heap (glibc ``mallopt``), so that the update's MB-sized
+    temporaries reuse warm pages instead of being mapped afresh, page-faulted in and unmapped at every
+    gradient step. Process-wide and harmless beyond that (the heap stays at its high-water mark); the
+    arithmetic is unchanged. :class:`BatchedTrainer` calls it; a no-op returning False without glibc.
+
+    Measured (2026-12-20, N = 5 HalfCheetah-sized agents, CPU time of one update, both cores busy
+    with other jobs): 54.8 -> 46.1 ms alone, 43.8 ms with :class:`fsbench.sac.agents._Head`
+    (``benchmarks/bench_sac.py --update``)."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+        return bool(libc.mallopt(m_mmap_threshold, 256 << 20)) and bool(libc.mallopt(m_trim_threshold, 1 << 30))
+    except (OSError, AttributeError):
+        return False
 _FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
@@ -87,6 +110,7 @@ class BatchedTrainer:
 
         if len(env_fns) != len(seeds) or not seeds:
             raise FsbenchError(f"BatchedTrainer needs one seed per env, got {len(env_fns)} envs and {len(seeds)} seeds")
+        retain_freed_memory()
         self.envs = [f() for f in env_fns]
         self.seeds, self.hyper, self.device = [int(s) for s in seeds], hyper, torch.device(device)
         obs_dim, act_dim = self.envs[0].observation_space.shape[0], self.envs[0].action_space.shape[0]
