@@ -22,7 +22,12 @@ measured in the same run: env steps/s per agent and in aggregate, the ratio to S
 the FLOP ceiling its updates reach (the update's matmul FLOPs, :func:`update_flops`, over the time of
 the whole loop, against a big single-core ``torch.mm`` measured in the same run, times the threads).
 
-    python benchmarks/bench_sac.py --steps 600 --batched 1,4,8,16 --batched-steps 600 --skip-builder
+It also prints the share of one core's FLOP ceiling that SB3 itself reaches by the same FLOP count:
+``100 %`` over that share bounds any trainer's speed-up per core (SB3's actor loss does ~12 % more
+arithmetic than counted, so the bound is generous to SB3's side). Give ``--batched-steps`` equal to
+``--steps``: the first 100 steps of every run take no gradient step.
+
+    python benchmarks/bench_sac.py --steps 1000 --batched 1,4,8,16 --batched-steps 1000 --skip-builder
 
 ``--update 1,5,8`` times one gradient step of N agents (:meth:`fsbench.sac.BatchedSAC.update`, HalfCheetah's
 17 -> 256 -> 256 -> 12 actor and 23 -> 256 -> 256 -> 1 critics, random batches) in CPU time, four ways
@@ -239,6 +244,9 @@ def main(argv: list[str] | None = None) -> None:
         fs, sb = [], []
         sizes = [int(x) for x in args.batched.split(",") if x]
         batched: dict[int, list[float]] = {n: [] for n in sizes}
+        # Untimed warm-up: the first SAC run in a process pays one-time costs (lazy imports, MKL's and the
+        # allocator's first calls); measured 2026-12-20, a cold SB3 run was 59.6 env-steps/s, a warm one 83.3.
+        bench_sb3(200)
         for _ in range(args.repeats):
             if not args.skip_builder:
                 fs.append(bench_fsbench(args.steps, every, Path(tmp)))
@@ -271,6 +279,12 @@ def main(argv: list[str] | None = None) -> None:
         flops = update_flops(11, 3)
         print(f"batched trainer, {args.batched_steps} env steps per agent, {args.threads} thread(s); matmul peak "
               f"{peak:.0f} GFLOP/s ({args.threads} x single-core torch.mm); update {flops / 1e6:.0f} MFLOP per agent:")
+        sb3_pct = 100 * max(sb) * max(0, args.steps - 100) / args.steps * flops / 1e9 / (peak / args.threads)
+        print(f"  SB3 (one core) reaches {sb3_pct:.1f} % of one core's FLOP ceiling by the same count, so no trainer "
+              f"can beat it by more than {100 / sb3_pct:.2f}x per core")
+        if args.batched_steps != args.steps:
+            print(f"  note: {args.batched_steps} batched vs {args.steps} SB3 steps: the first 100 steps of each take no "
+                  f"gradient step, so 'x SB3' is fair only with --batched-steps equal to --steps")
         print("      N  steps/s per agent  aggregate  x SB3  % of FLOP ceiling")
         learn_frac = max(0, args.batched_steps - 100) / args.batched_steps  # steps that also take a gradient step
         for n in sizes:
