@@ -36,6 +36,7 @@ import hashlib
 import json
 import re
 import tomllib
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
@@ -182,10 +183,20 @@ class Suite:
         raise UnknownNameError(f"unit of suite {self.name}", key, [u.key for u in self.units()],
                                f"fsbench data status --suite {self.name}")
 
-    def select(self, only: str | None) -> list[Unit]:
-        """Units matching ``--only ENV`` or ``--only ENV/VARIANT`` (``ENV/base`` for the base policy)."""
+    def select(self, only: str | Sequence[str] | None) -> list[Unit]:
+        """Units matching ``--only ENV`` or ``--only ENV/VARIANT`` (``ENV/base`` for the base policy).
+
+        Several selections (``--only`` given more than once) give their union, in the order named, each
+        unit once: ``fsbench data build --only Hopper/a --only Hopper/b`` trains exactly those two
+        targets (one batched group with ``--workers 1``), which is how a build is cut into pieces
+        that each finish within a sitting."""
         if not only:
             return self.units()
+        if not isinstance(only, str):
+            out: list[Unit] = []
+            for one in only:
+                out += [u for u in self.select(one) if u not in out]
+            return out
         if "/" not in only:
             if only not in self.envs:
                 raise UnknownNameError(f"env of suite {self.name}", only, self.envs)

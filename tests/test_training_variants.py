@@ -233,3 +233,16 @@ def test_batched_groups_fill_the_workers_and_keep_a_checkpointed_group(tmp_path:
     for workers in (1, 2, 4):
         keys = [[u.key for u in g] for g in _batched_groups(store, train, workers=workers)]
         assert keys == [[train[1].key, train[2].key], [train[0].key]]
+
+
+def test_only_given_several_times_selects_their_union(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """A build is cut into pieces with repeated ``--only``: the union of the selections, in the order
+    named, each unit once; a bad name anywhere in it is refused before anything is built."""
+    suite = get_suite("mini")
+    keys = [u.key for u in suite.select(["Hopper/base", "Hopper", "HalfCheetah/base"])]
+    assert keys == ["Hopper/base", *(u.key for u in suite.select("Hopper") if u.key != "Hopper/base"), "HalfCheetah/base"]
+    assert [u.key for u in suite.select(("Walker2d/base",))] == ["Walker2d/base"]
+    code, _, err = cli(capsys, "data", "build", "--suite", "mini", "--root", str(tmp_path), "--only", "Hopper/base",
+                       "--only", "Hoper/base", "--no-progress")
+    assert code != 0 and "'Hoper/base'" in err and "Did you mean 'Hopper/base'" in err
+    assert not any(tmp_path.iterdir())  # nothing was built

@@ -161,14 +161,15 @@ def data() -> None:
               help="local: a process pool on this machine; ray: Ray tasks (pip install 'fsbench[ray]').")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="Units built in parallel (local processes, or CPUs of a local Ray).")
-@click.option("--only", metavar="ENV[/VARIANT]", default=None,
-              help="Build only this env's units, or one unit (ENV/base for the base policy).")
+@click.option("--only", metavar="ENV[/VARIANT]", multiple=True,
+              help="Build only this env's units, or one unit (ENV/base for the base policy); repeat it to build "
+                   "several (their union).")
 @click.option("--role", type=click.Choice(["base", "evaluation", "training"]), default=None,
               help="Build only the units of this role (training: a suite's training-only variants).")
 @click.option("--address", metavar="ADDR", default=None, help="Ray cluster to join (e.g. auto); ray backend only.")
 @click.option("--root", type=click.Path(file_okay=False, path_type=Path), default=None, help=ROOT_HELP)
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Draw progress bars (stderr).")
-def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, role: str | None, address: str | None,
+def build_cmd(suite_name: str, backend: str, workers: int, only: tuple[str, ...], role: str | None, address: str | None,
               root: Path | None, progress: bool) -> None:
     """Build every missing artifact of a suite; finished units are skipped, killed ones resume."""
     from fsbench.builder import build
@@ -187,7 +188,7 @@ def build_cmd(suite_name: str, backend: str, workers: int, only: str | None, rol
 
     units = [u for u in suite.select(only) if role is None or u.role == role]
     if not units:
-        raise FsbenchError(f"suite {suite.name} has no {role} unit{' in ' + only if only else ''}")
+        raise FsbenchError(f"suite {suite.name} has no {role} unit{' in ' + ', '.join(only) if only else ''}")
     try:
         with stop_on_signals():
             report = build(suite, backend=backend, workers=workers, root=root, address=address,
