@@ -54,6 +54,7 @@ import platform
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -101,17 +102,23 @@ def update_flops(obs_dim: int, act_dim: int, batch: int = 256, hidden: tuple[int
     return 4 * actor - actor_first + 6 * critics - critic_first
 
 
-def matmul_peak(threads: int, size: int = 2048, repeats: int = 5) -> float:
-    """GFLOP/s of a ``size``-square float32 ``torch.mm`` with ``threads`` threads."""
+def matmul_peak(threads: int, size: int = 2048, repeats: int = 5,
+                clock: Callable[[], float] = time.perf_counter) -> float:
+    """GFLOP/s of a ``size``-square float32 ``torch.mm`` with ``threads`` threads, timed by ``clock``."""
     import torch
 
     torch.set_num_threads(threads)
     a, b = torch.randn(size, size), torch.randn(size, size)
     a @ b
-    t0 = time.perf_counter()
+    t0 = clock()
     for _ in range(repeats):
         a @ b
-    return repeats * 2 * size ** 3 / (time.perf_counter() - t0) / 1e9
+    return repeats * 2 * size ** 3 / (clock() - t0) / 1e9
+
+
+def learning_fraction(steps: int, learning_starts: int = 100) -> float:
+    """Share of a run's env steps that also take a gradient step (none before ``learning_starts``)."""
+    return max(0, steps - learning_starts) / steps
 
 
 def bench_batched(n: int, steps: int, threads: int, device: str = "cpu") -> float:
@@ -152,13 +159,7 @@ def update_worker(sizes: list[int], repeats: int, retain: bool) -> dict[str, Any
     torch.set_num_threads(1)
     if retain:
         retain_freed_memory()
-    a = torch.randn(1024, 1024)
-    b = torch.randn(1024, 1024)
-    a @ b
-    t0 = time.process_time()
-    for _ in range(10):
-        a @ b
-    peak = 10 * 2 * 1024 ** 3 / (time.process_time() - t0) / 1e9
+    peak = matmul_peak(1, size=1024, repeats=10, clock=time.process_time)
     new_mlp = agents._mlp
     out: dict[str, Any] = {"peak": peak, "ms": {}}
     od, ad, bsz = 17, 6, 256
@@ -279,14 +280,14 @@ def main(argv: list[str] | None = None) -> None:
         flops = update_flops(11, 3)
         print(f"batched trainer, {args.batched_steps} env steps per agent, {args.threads} thread(s); matmul peak "
               f"{peak:.0f} GFLOP/s ({args.threads} x single-core torch.mm); update {flops / 1e6:.0f} MFLOP per agent:")
-        sb3_pct = 100 * max(sb) * max(0, args.steps - 100) / args.steps * flops / 1e9 / (peak / args.threads)
+        sb3_pct = 100 * max(sb) * learning_fraction(args.steps) * flops / 1e9 / (peak / args.threads)
         print(f"  SB3 (one core) reaches {sb3_pct:.1f} % of one core's FLOP ceiling by the same count, so no trainer "
               f"can beat it by more than {100 / sb3_pct:.2f}x per core")
         if args.batched_steps != args.steps:
             print(f"  note: {args.batched_steps} batched vs {args.steps} SB3 steps: the first 100 steps of each take no "
                   f"gradient step, so 'x SB3' is fair only with --batched-steps equal to --steps")
         print("      N  steps/s per agent  aggregate  x SB3  % of FLOP ceiling")
-        learn_frac = max(0, args.batched_steps - 100) / args.batched_steps  # steps that also take a gradient step
+        learn_frac = learning_fraction(args.batched_steps)
         for n in sizes:
             per = max(batched[n])
             gflops = per * n * learn_frac * flops / 1e9
