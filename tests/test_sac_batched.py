@@ -69,15 +69,24 @@ def test_update_equals_sb3_train_on_the_same_samples_and_noise(monkeypatch: pyte
     assert agents.n_updates == model._n_updates == 50
 
 
-def test_learn_replays_sb3_learn_with_timeouts() -> None:
+# HalfCheetah never terminates and has other widths (17 -> 6); its dynamics amplify the trainers' float32
+# rounding faster: on the AMD EPYC the actions agree to ~1e-6 until step ~170, then drift to ~1e-3 and the
+# observations to ~0.1 by step 200 (each reset brings them back to ~1e-9), the weights to ~1e-2. A real
+# difference (an order of operations, a width, a reset) shows at the first learning step, at O(1).
+_REPLAY_TOLERANCES = {"Hopper": (200, 1e-3, 1e-3), "HalfCheetah": (150, 1e-3, 5e-2)}
+
+
+@pytest.mark.parametrize("env_name", sorted(_REPLAY_TOLERANCES))
+def test_learn_replays_sb3_learn_with_timeouts(env_name: str) -> None:
     """A short real run: the batched trainer with seeds (0, 1) collects what ``SAC(seed).learn`` collects
     (same observations, dones and time-limit truncations, stored as timeouts) and ends at SB3's weights."""
     from stable_baselines3 import SAC
 
     steps, hyper = 200, Hyper(batch_size=32, buffer_size=200)
+    close_steps, obs_atol, weight_atol = _REPLAY_TOLERANCES[env_name]
 
     def make() -> object:
-        return make_env("Hopper", max_episode_steps=25)  # short episodes: truncations within the run
+        return make_env(env_name, max_episode_steps=25)  # short episodes: truncations within the run
 
     trainer = BatchedTrainer([make, make], [0, 1], hyper)
     trainer.learn(steps)
@@ -85,17 +94,20 @@ def test_learn_replays_sb3_learn_with_timeouts() -> None:
         model = SAC("MlpPolicy", make(), seed=seed, device="cpu", batch_size=32, buffer_size=steps)
         model.learn(steps)
         rb, mine = model.replay_buffer, {k: v[i].numpy() for k, v in trainer.buffers.data.items()}
-        assert rb.timeouts.sum() > 0 and rb.dones.sum() > rb.timeouts.sum()  # both kinds of episode end happen
+        assert rb.timeouts.sum() > 0
+        if env_name == "Hopper":
+            assert rb.dones.sum() > rb.timeouts.sum()  # both kinds of episode end happen
         np.testing.assert_array_equal(mine["timeouts"][:, 0], rb.timeouts[:, 0])
         np.testing.assert_array_equal(mine["dones"][:, 0], rb.dones[:, 0])
         # float32 rounding of the two trainers' forward passes (baddbmm vs SB3's addmm) differs by CPU and
-        # grows along the rollout: at most 1.3e-4 by step 200 on an AMD EPYC (AVX2), far less elsewhere
-        np.testing.assert_allclose(mine["observations"], rb.observations[:, 0], atol=1e-3)
-        np.testing.assert_allclose(mine["next_observations"], rb.next_observations[:, 0], atol=1e-3)
+        # grows along the rollout: on Hopper at most 1.3e-4 by step 200 on an AMD EPYC (AVX2), far less elsewhere
+        np.testing.assert_allclose(mine["observations"][:close_steps], rb.observations[:close_steps, 0], atol=obs_atol)
+        np.testing.assert_allclose(mine["next_observations"][:close_steps], rb.next_observations[:close_steps, 0],
+                                   atol=obs_atol)
         assert trainer.episodes[i] == model._episode_num
-        # the same samples up to that rounding: 100 updates later the weights agree to 3.4e-4 on the AMD EPYC
-        # (the strict step-for-step check on identical samples is the 1e-5 test above)
-        assert _max_diff(trainer.agents.get_agent(i), conv.sb3_tensors(model)) < 1e-3
+        # the same samples up to that rounding: 100 updates later Hopper's weights agree to 3.4e-4 on the AMD
+        # EPYC (the strict step-for-step check on identical samples is the 1e-5 test above)
+        assert _max_diff(trainer.agents.get_agent(i), conv.sb3_tensors(model)) < weight_atol
     # the minibatch masks timeouts out of the terminal flag, as SB3's buffer does
     rows = np.nonzero(trainer.buffers.data["timeouts"][0, :, 0].numpy())[0]
     batch = trainer.buffers.gather(np.stack([rows, rows]))  # agent 0's truncated transitions
