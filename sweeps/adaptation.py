@@ -23,7 +23,6 @@ are written after every (method, batch size) and an interrupted sweep resumes fr
 from __future__ import annotations
 
 import argparse
-import copy
 import itertools
 import json
 import platform
@@ -31,18 +30,17 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
+from validation import env_spaces, pretrain_context, task_loss
 
 import fsbench
-from fsbench.envs import base_gym_id
-from fsbench.method import PretrainContext, Support, method_config
+from fsbench.method import method_config
 from fsbench.provenance import sha256_json
 from fsbench.registry import load_method
 from fsbench.store import Store
-from fsbench.suite import Unit, get_suite
-from fsbench.tasks import TaskKey, query_indices, support_indices, task_seed
+from fsbench.suite import get_suite
+from fsbench.tasks import TaskKey
 
 FULL = 1 << 30
 """``--batch-sizes full``: one minibatch holds the whole support (one Adam step per epoch)."""
@@ -74,9 +72,7 @@ def main() -> None:
         sys.exit(f"suite {suite.name} has no training-only variants of {args.env} (is `training_variants` active?)")
     shots, seeds = [int(k) for k in args.shots.split(",")], [int(s) for s in args.seeds.split(",")]
     sizes = [FULL if b == "full" else int(b) for b in args.batch_sizes.split(",")]
-    env = gym.make(base_gym_id(args.env))
-    obs_space, act_space = env.observation_space, env.action_space
-    env.close()
+    spaces = env_spaces(args.env)
     print(f"adaptation batch-size sweep: {args.env}, {len(variants)} training-only variants, K = {shots}, "
           f"seeds {seeds}, methods {args.methods}", flush=True)
     trajectories = {v.key: fsbench.load_trajectories(suite, v.key) for v in variants}  # regenerated on first use
@@ -94,20 +90,12 @@ def main() -> None:
             continue
         cls = load_method(name)
         method = cls(method_config(cls, {"adapt_batch_size": str(bs)}))
-        ctx = PretrainContext(suite=suite.name, env=args.env, base_env_id=base_gym_id(args.env), fold=None,
-                              seed=0, device="cpu", cache_dir=Path("/tmp/fsbench-sweep"),
-                              observation_space=obs_space, action_space=act_space,
-                              _base_policy=lambda: store.load_policy(Unit(args.env, None)), _training_tasks=list)
-        method.pretrain(ctx)
+        method.pretrain(pretrain_context(suite.name, args.env, store, spaces, fold=None, seed=0))
         t0 = time.process_time()
         losses: dict[str, float] = {}
         for v, k, seed in itertools.product(variants, shots, seeds):
-            traj = trajectories[v.key]
             task = TaskKey(suite.name, v.key, k, seed)
-            m = copy.deepcopy(method)
-            m.adapt(Support(traj[support_indices(task, len(traj))], obs_space, act_space, task_seed(task)))
-            q_obs, q_act = traj[query_indices(task, len(traj))].flat()
-            losses[f"{v.key}|{k}|{seed}"] = float(np.mean((m.predict(q_obs).astype(np.float64) - q_act) ** 2))
+            losses[f"{v.key}|{k}|{seed}"] = task_loss(method, trajectories[v.key], task, spaces)
         per_k = {str(k): geomean([x for key, x in losses.items() if key.split("|")[1] == str(k)]) for k in shots}
         row = {"method": name, "batch_size": bs, "cpu_s": time.process_time() - t0, "losses": losses,
                "geomean_per_k": per_k, "geomean": geomean(list(losses.values()))}

@@ -18,7 +18,6 @@ prints one row per configuration and writes them (with the command and data hash
 from __future__ import annotations
 
 import argparse
-import copy
 import itertools
 import json
 import platform
@@ -26,17 +25,16 @@ import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import torch
+from validation import env_spaces, pretrain_context, task_loss
 
 import fsbench
-from fsbench.envs import base_gym_id
-from fsbench.method import PretrainContext, Support, TrainingTask, method_config
+from fsbench.method import TrainingTask, method_config
 from fsbench.registry import load_method
 from fsbench.store import Store
-from fsbench.suite import Unit, get_suite
-from fsbench.tasks import TaskKey, folds, query_indices, support_indices, task_seed
+from fsbench.suite import get_suite
+from fsbench.tasks import TaskKey, folds
 
 
 def main() -> None:
@@ -62,10 +60,7 @@ def main() -> None:
     val, train = held[0], [v for v in fold.train if v.category != args.validate]
     tasks = [TrainingTask(v.key, v.category, store.load_trajectories(suite.unit(v.key))) for v in train]
     val_traj = store.load_trajectories(suite.unit(val.key))
-    env = gym.make(base_gym_id(args.env))
-    obs_space, act_space = env.observation_space, env.action_space
-    env.close()
-    base = Unit(args.env, None)
+    spaces = env_spaces(args.env)
     cls = load_method("multitask")
     shots = [int(k) for k in args.shots.split(",")]
     print(f"Multi-Task validation sweep: {args.env}, fold {args.fold} (never loaded: {[v.key for v in fold.test]}); "
@@ -84,20 +79,14 @@ def main() -> None:
             continue
         overrides = {"pretrain_batch_size": bs, "pretrain_weight_decay": wd}
         method = cls(method_config(cls, overrides))
-        ctx = PretrainContext(suite=suite.name, env=args.env, base_env_id=base_gym_id(args.env), fold=args.fold,
-                              seed=args.seed, device="cpu", cache_dir=Path("/tmp/fsbench-sweep"),
-                              observation_space=obs_space, action_space=act_space,
-                              _base_policy=lambda: store.load_policy(base), _training_tasks=lambda: list(tasks))
+        ctx = pretrain_context(suite.name, args.env, store, spaces, fold=args.fold, seed=args.seed,
+                               training_tasks=lambda: list(tasks))
         t0 = time.perf_counter()
         method.pretrain(ctx)
         pretrain_s = time.perf_counter() - t0
         losses = {}
         for k in shots:
-            task = TaskKey(suite.name, val.key, k, args.seed)
-            m = copy.deepcopy(method)
-            m.adapt(Support(val_traj[support_indices(task, len(val_traj))], obs_space, act_space, task_seed(task)))
-            q_obs, q_act = val_traj[query_indices(task, len(val_traj))].flat()
-            losses[k] = float(np.mean((m.predict(q_obs).astype(np.float64) - q_act) ** 2))
+            losses[k] = task_loss(method, val_traj, TaskKey(suite.name, val.key, k, args.seed), spaces)
         score = float(np.exp(np.mean(np.log(list(losses.values())))))
         rows.append({"pretrain_batch_size": int(bs), "pretrain_weight_decay": float(wd), "pretrain_s": pretrain_s,
                      "final_train_loss": method.pretrain_result.losses[-1],
