@@ -14,6 +14,7 @@ FLOPs counted (multiply-adds x 2; biases, activations, loss and Adam ignored):
     python benchmarks/bench_adaptation.py                   # 1 thread and torch's default thread count
     python benchmarks/bench_adaptation.py --threads 1 --shots 1,10 --epochs 5 --device cuda
     python benchmarks/bench_adaptation.py --batched 1,8,32 --shots 1,10,50 --epochs 2   # batched mode
+    python benchmarks/bench_adaptation.py --threads 1 --shots 1,50 --epochs 2 --batched 8 --minibatches 32,64,256
 
 Timings are wall-clock best-of ``--repeats``; on a loaded machine they are noisy and, with several
 threads, can collapse (threads wait for preempted peers), which the 1-thread row makes visible.
@@ -95,6 +96,8 @@ def main() -> None:
     parser.add_argument("--matmul", type=int, default=2048, help="n of the peak matmul")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batched", default="", help="comma-separated batch sizes B: add the batched mode")
+    parser.add_argument("--minibatches", default="256", help="comma-separated adaptation minibatch sizes "
+                        "(the method's adapt_batch_size) of the batched mode's rows")
     args = parser.parse_args()
 
     env = gym.make(f"fsbench/{args.env}-base-v0")
@@ -143,8 +146,11 @@ def main() -> None:
                       f"  {100 * gflops / peak:5.1f} % of peak", flush=True)
     if args.batched:
         torch.set_num_threads(1)
-        batched_mode(methods["finetune"], env, shots, [int(b) for b in args.batched.split(",")], args.epochs,
-                     flops["finetune"], max(args.repeats, 1), args.device)
+        for mb in [int(m) for m in args.minibatches.split(",")]:
+            method = FineTuning(method_config(FineTuning, {"adapt_epochs": args.epochs, "adapt_batch_size": mb}))
+            method.pretrain(ctx)
+            batched_mode(method, env, shots, [int(b) for b in args.batched.split(",")], args.epochs,
+                         flops["finetune"], max(args.repeats, 1), args.device, mb)
 
 
 def cpu_peak(device: str) -> float:
@@ -165,16 +171,18 @@ def cpu_peak(device: str) -> float:
 
 
 def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int, flops: int,
-                 repeats: int, device: str) -> None:
-    """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side."""
+                 repeats: int, device: str, minibatch: int = 256) -> None:
+    """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side,
+    at adaptation minibatch ``minibatch`` (``method``'s ``adapt_batch_size``). The FLOPs per sample do not
+    depend on it (an epoch is the same arithmetic in more, smaller steps), so samples/s compares costs."""
     from fsbench.batched import adapt_many, fit_batch
     from fsbench.training import BCConfig
 
     obs_dim, act_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])  # type: ignore[index]
-    fused = BCConfig(epochs=epochs, fused_adam=True)
+    fused = BCConfig(epochs=epochs, batch_size=minibatch, fused_adam=True)
     gpu = device.startswith("cuda")
     clock = time.perf_counter if gpu else time.process_time
-    print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, batch 256, 1 thread; "
+    print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, minibatch {minibatch}, 1 thread; "
           f"{'wall' if gpu else 'CPU'} time, best of {repeats}; peak re-measured before each row")
     print(f"{'K':>3} {'path':<22} {'B':>3} {'wall s':>8} {'samples/s':>11} {'GFLOP/s':>8} {'% peak':>7} {'speed-up':>8}")
     for k in shots:

@@ -83,8 +83,10 @@ def bench_sb3(steps: int) -> float:
     import torch
     from stable_baselines3 import SAC
 
+    from fsbench.sac.sb3 import quiet_logger
+
     torch.set_num_threads(1)
-    model = SAC("MlpPolicy", gym.make("Hopper-v5"), seed=0, device="cpu", verbose=0)
+    model = quiet_logger(SAC("MlpPolicy", gym.make("Hopper-v5"), seed=0, device="cpu", verbose=0))
     t0 = time.perf_counter()
     model.learn(steps)
     return steps / (time.perf_counter() - t0)

@@ -54,10 +54,11 @@ def run_sb3(unit: Any, seed: int, steps: int, every: int, blocks: int) -> list[d
     from stable_baselines3 import SAC
 
     from fsbench.builder import unit_env_factory
+    from fsbench.sac.sb3 import quiet_logger
 
     torch.set_num_threads(1)
-    model = SAC("MlpPolicy", unit_env_factory(unit)(), seed=seed, device="cpu", verbose=0,
-                buffer_size=min(1_000_000, steps))
+    model = quiet_logger(SAC("MlpPolicy", unit_env_factory(unit)(), seed=seed, device="cpu", verbose=0,
+                             buffer_size=min(1_000_000, steps)))
     curve = []
     t0 = time.time()
     while model.num_timesteps < steps:

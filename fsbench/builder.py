@@ -370,6 +370,8 @@ def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
+    from fsbench.sac.sb3 import quiet_logger
+
     total = suite.sac.steps_for(unit.env)
     work = store.work_dir(unit)
     work.mkdir(parents=True, exist_ok=True)
@@ -395,6 +397,7 @@ def _train_sb3(suite: Suite, unit: Unit, store: Store, manifest: dict[str, Any])
     else:
         kwargs = {"buffer_size": min(1_000_000, total), **suite.sac.kwargs}
         model = SAC("MlpPolicy", env, seed=seed, device=device, verbose=0, **kwargs)
+    quiet_logger(model)  # else every learn() below leaves an empty SB3-<time> dir in the temp dir
     torch.set_num_threads(1)
 
     class Progress(BaseCallback):

@@ -12,6 +12,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -191,7 +192,11 @@ def test_killed_build_resumes_from_its_checkpoint(tmp_path: Path, monkeypatch: p
     assert progress is None or progress["stage"] == "sac"
 
     monkeypatch.setattr(builder, "get_suite", lambda name, root=None: suite)
+    temp = tmp_path / "temp"  # SB3's default logger would leave an SB3-<time> dir here per learn() chunk
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     result = build_unit("killtest", "Hopper/base", str(root))
+    assert not list(temp.glob("SB3-*")), "the SB3 build left its logger dirs in the temp dir"
     m = store.manifest(unit)
     assert m == result["manifest"]
     assert m["training"]["resumed_from"] == [ckpt] and m["training"]["total_timesteps"] == 1000

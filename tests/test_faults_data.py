@@ -470,11 +470,12 @@ def test_sb3_checkpoint_is_checked_before_sac_load_unpickles_it(tmp_path: Path, 
 
     from fsbench.builder import _checkpoint_problem
     from fsbench.envs import make_env
+    from fsbench.sac.sb3 import quiet_logger
 
     torch.set_num_threads(1)
     ckpt = tmp_path / "ckpt-10"
     ckpt.mkdir()
-    model = SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=20, learning_starts=5)
+    model = quiet_logger(SAC("MlpPolicy", make_env("Hopper"), seed=0, device="cpu", buffer_size=20, learning_starts=5))
     model.learn(10)
     model.save(ckpt / "model.zip")
     model.save_replay_buffer(ckpt / "replay_buffer.pkl")

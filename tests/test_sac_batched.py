@@ -31,13 +31,12 @@ def test_update_equals_sb3_train_on_the_same_samples_and_noise(monkeypatch: pyte
     samples and Gaussian noise (SB3's buffer ``sample`` and ``Normal.rsample`` are instrumented to return
     them): every parameter, Adam moment and the entropy coefficient agree to 1e-5."""
     import torch.distributions as dist
-    from stable_baselines3.common.logger import configure
     from stable_baselines3.common.type_aliases import ReplayBufferSamples
 
     torch.manual_seed(0)
     hyper = Hyper()
     model = conv._construct(make_env("Hopper"), 0, hyper)[0]
-    model.set_logger(configure(None, [""]))
+    conv.quiet_logger(model)
     agents = BatchedSAC(2, 11, 3, hyper)
     agents.set_agent(0, conv.sb3_tensors(model))
     agents.set_agent(1, conv.initial_agent(make_env("Hopper"), 1, hyper)[0])
@@ -91,7 +90,7 @@ def test_learn_replays_sb3_learn_with_timeouts(env_name: str) -> None:
     trainer = BatchedTrainer([make, make], [0, 1], hyper)
     trainer.learn(steps)
     for i, seed in enumerate((0, 1)):
-        model = SAC("MlpPolicy", make(), seed=seed, device="cpu", batch_size=32, buffer_size=steps)
+        model = conv.quiet_logger(SAC("MlpPolicy", make(), seed=seed, device="cpu", batch_size=32, buffer_size=steps))
         model.learn(steps)
         rb, mine = model.replay_buffer, {k: v[i].numpy() for k, v in trainer.buffers.data.items()}
         assert rb.timeouts.sum() > 0

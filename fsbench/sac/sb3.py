@@ -96,6 +96,20 @@ def load_sb3(model: Any, tensors: dict[str, Tensor], n_updates: int, num_timeste
     model.num_timesteps, model._n_updates = int(num_timesteps), int(n_updates)
 
 
+def quiet_logger(model: Any) -> Any:
+    """Give an SB3 model a logger that writes nothing, and return the model.
+
+    Without one, every ``learn`` call configures SB3's default logger, which creates an empty
+    ``SB3-<timestamp>`` directory in the system temp dir even at ``verbose=0``: one per checkpoint
+    chunk of a build (a 1e6-step unit would leave 100). The values SB3 records stay readable in
+    ``model.logger.name_to_value``; logging draws no random numbers, so training is unchanged.
+    """
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
+    return model
+
+
 def _construct(env: Any, seed: int, hyper: Hyper) -> tuple[Any, Tensor, tuple[Any, ...]]:
     """A real ``SAC("MlpPolicy", env, seed=seed, ...)`` with ``hyper`` on CPU (a 1-row replay buffer), and
     the torch and NumPy global RNG states it leaves behind. SB3 seeds Python's, NumPy's and torch's
