@@ -39,13 +39,26 @@ def _unit(key: str) -> Any:
     return Unit(env, None if vid == "base" else parse_variant(key))
 
 
+FLIPPED = 0.5
+"""A HalfCheetah run counts as flipped when more than this share of its evaluation steps is upside down."""
+
+
 def evaluate(unit: Any, act: Any, blocks: int) -> dict[str, float]:
-    """Mean return and forward distance of ``act`` over ``blocks`` 1000-step blocks (fixed seeds)."""
+    """Mean return and forward distance of ``act`` over ``blocks`` 1000-step blocks (fixed seeds); for
+    HalfCheetah also ``upside_down``, the share of steps whose torso pitch (observation 1, the root's
+    ``rooty`` angle) is past +-pi/2: SAC's running-on-its-back local optimum (README, "Training-only
+    variants")."""
+    import numpy as np
+
     from fsbench.builder import unit_env_factory
     from fsbench.rollouts import rollout
 
-    _, stats = rollout(unit_env_factory(unit), act, blocks, 1000, f"parity/{unit.key}/eval", record=False)
-    return {"return": stats.mean_return, "distance": stats.mean_distance}
+    flips = unit.env == "HalfCheetah"
+    traj, stats = rollout(unit_env_factory(unit), act, blocks, 1000, f"parity/{unit.key}/eval", record=flips)
+    out = {"return": stats.mean_return, "distance": stats.mean_distance}
+    if traj is not None:
+        out["upside_down"] = float((np.abs(traj.obs[..., 1]) > np.pi / 2).mean())
+    return out
 
 
 def run_sb3(unit: Any, seed: int, steps: int, every: int, blocks: int) -> list[dict[str, float]]:
@@ -149,6 +162,12 @@ def _unit_table(unit: str, by_trainer: dict[str, list[dict[str, Any]]]) -> str:
     gaps = [spread_gap(values("sb3", c), values("batched", c)) for c in columns]
     if any(g is not None for g in gaps):
         lines.append("| gap (batched - sb3) / pooled std | | " + " | ".join("" if g is None else f"{g:+.2f}" for g in gaps) + " |")
+    flipped = {t: [r for r in rs if r["curve"] and "upside_down" in r["curve"][-1]] for t, rs in by_trainer.items()}
+    if any(flipped.values()):
+        lines.append("\nRuns upside down at their last checkpoint (more than "
+                     f"{FLIPPED:.0%} of evaluation steps with the torso pitched past +-pi/2): "
+                     + "; ".join(f"{t} {sum(r['curve'][-1]['upside_down'] > FLIPPED for r in rs)} of {len(rs)}"
+                                 for t, rs in sorted(flipped.items()) if rs))
     return "\n".join(lines)
 
 
