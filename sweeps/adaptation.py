@@ -15,7 +15,8 @@ whatever its scale), and per K the paired ratio to 256.
 
     python sweeps/adaptation.py --env HalfCheetah --out sweeps/adaptation-HalfCheetah.json
 
-needs the env's training-only variants in the suite (``training_variants`` active in ``mini.toml``)
+All of a row's tasks are adapted together (:func:`validation.task_losses`, the runner's batched path,
+bitwise its one-task path). Needs the env's training-only variants in the suite (``training_variants`` active in ``mini.toml``)
 and their policies built or shipped; their rollouts are regenerated on first use (~20 s each). Rows
 are written after every (method, batch size) and an interrupted sweep resumes from ``--out``.
 """
@@ -32,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from validation import env_spaces, pretrain_context, task_loss
+from validation import env_spaces, pretrain_context, task_losses
 
 import fsbench
 from fsbench.method import method_config
@@ -92,10 +93,10 @@ def main() -> None:
         method = cls(method_config(cls, {"adapt_batch_size": str(bs)}))
         method.pretrain(pretrain_context(suite.name, args.env, store, spaces, fold=None, seed=0))
         t0 = time.process_time()
-        losses: dict[str, float] = {}
-        for v, k, seed in itertools.product(variants, shots, seeds):
-            task = TaskKey(suite.name, v.key, k, seed)
-            losses[f"{v.key}|{k}|{seed}"] = task_loss(method, trajectories[v.key], task, spaces)
+        tasks = [TaskKey(suite.name, v.key, k, seed) for v, k, seed in itertools.product(variants, shots, seeds)]
+        # adapted together, as the runner's batched cells (bitwise the one-task path: sweeps/validation.py)
+        scores = task_losses(method, [trajectories[t.variant] for t in tasks], tasks, spaces)
+        losses = {f"{t.variant}|{t.shots}|{t.seed}": x for t, x in zip(tasks, scores, strict=True)}
         per_k = {str(k): geomean([x for key, x in losses.items() if key.split("|")[1] == str(k)]) for k in shots}
         row = {"method": name, "batch_size": bs, "cpu_s": time.process_time() - t0, "losses": losses,
                "geomean_per_k": per_k, "geomean": geomean(list(losses.values()))}

@@ -9,13 +9,14 @@ pretrained method, the mean squared error of ``predict`` over the query steps an
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from fsbench.batched import adapt_many, predict_many
 from fsbench.envs import base_gym_id
 from fsbench.method import PretrainContext, Support, TrainingTask
 from fsbench.store import Store
@@ -47,3 +48,19 @@ def task_loss(method: Any, traj: Trajectories, task: TaskKey, spaces: tuple[gym.
     m.adapt(Support(traj[support_indices(task, len(traj))], spaces[0], spaces[1], task_seed(task)))
     q_obs, q_act = traj[query_indices(task, len(traj))].flat()
     return float(np.mean((m.predict(q_obs).astype(np.float64) - q_act) ** 2))
+
+
+def task_losses(method: Any, trajs: Sequence[Trajectories], tasks: Sequence[TaskKey],
+                spaces: tuple[gym.spaces.Box, gym.spaces.Box]) -> list[float]:
+    """:func:`task_loss` of every ``(trajs[i], tasks[i])``, the copies adapted and scored together as the
+    runner's batched cells are (:func:`fsbench.batched.adapt_many`, :func:`fsbench.batched.predict_many`;
+    bitwise the one-task path on the CPU, ``tests/test_batched_adaptation.py``), which is several times
+    cheaper at small adaptation minibatches."""
+    if len(trajs) != len(tasks):
+        raise ValueError(f"{len(trajs)} trajectory sets for {len(tasks)} tasks")
+    methods = [copy.deepcopy(method) for _ in tasks]
+    adapt_many(methods, [Support(t[support_indices(k, len(t))], spaces[0], spaces[1], task_seed(k))
+                         for t, k in zip(trajs, tasks, strict=True)])
+    queries = [t[query_indices(k, len(t))].flat() for t, k in zip(trajs, tasks, strict=True)]
+    preds = predict_many(methods, [obs for obs, _ in queries])
+    return [float(np.mean((p.astype(np.float64) - act) ** 2)) for p, (_, act) in zip(preds, queries, strict=True)]
