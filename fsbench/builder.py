@@ -90,13 +90,33 @@ def _pid_start(pid: int) -> int | None:
 
 
 def _write_progress(store: Store, unit: Unit, stage: str, done: int, total: int) -> None:
-    """Record the build's stage and who runs it (pid, its start time and host: how status tells a dead build)."""
+    """Record the build's stage and who runs it (pid, its start time and host: how status tells a dead build).
+
+    ``since`` keeps the time and count of this process's first report of the stage, so a reader can
+    tell the rate (:func:`progress_rate`) without a second look."""
     import socket
 
-    pid = os.getpid()
+    pid, now = os.getpid(), time.time()
+    old = read_progress(store, unit) or {}
+    since = old.get("since") if old.get("pid") == pid and old.get("stage") == stage else None
+    if not (isinstance(since, dict) and isinstance(since.get("time"), (int, float))
+            and isinstance(since.get("done"), int)):
+        since = {"time": now, "done": int(done)}
     atomic_write_json(store.work_dir(unit) / "progress.json",
-                      {"stage": stage, "done": int(done), "total": int(total), "time": time.time(), "pid": pid,
-                       "pid_start": _pid_start(pid), "host": socket.gethostname()})
+                      {"stage": stage, "done": int(done), "total": int(total), "time": now, "pid": pid,
+                       "pid_start": _pid_start(pid), "host": socket.gethostname(), "since": since})
+
+
+def progress_rate(progress: dict[str, Any], min_seconds: float = 60.0) -> float | None:
+    """Steps per second of ``progress``'s stage since its process first reported it (None until
+    ``min_seconds`` have passed, or for a record without ``since``)."""
+    since = progress.get("since")
+    try:
+        seconds = float(progress["time"]) - float(since["time"])  # type: ignore[index]
+        steps = int(progress["done"]) - int(since["done"])  # type: ignore[index]
+    except (KeyError, TypeError, ValueError):
+        return None
+    return steps / seconds if seconds >= min_seconds and steps > 0 else None
 
 
 def read_progress(store: Store, unit: Unit) -> dict[str, Any] | None:

@@ -15,6 +15,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -298,21 +299,43 @@ def test_cli_status_in_progress_interrupted_missing(built_tiny, tmp_path: Path) 
     root = built_tiny.copy(tmp_path / "tiny")
     store = Store(get_suite("tiny"), root)
     running, killed, gone = (store.suite.unit(k) for k in TINY_KEYS[1:4])
+    now = time.time()
     for unit, pid, age in ((running, os.getpid(), 0.0), (killed, 2**22 + 12345, 3600.0)):
         shutil.rmtree(store.unit_dir(unit))
         work = store.work_dir(unit)
         work.mkdir(parents=True)
         (work / "progress.json").write_text(json.dumps(
-            {"stage": "sac", "done": 250, "total": 400, "time": time.time() - age, "pid": pid}))
+            {"stage": "sac", "done": 250, "total": 400, "time": now - age, "pid": pid,
+             "since": {"time": now - age - 600.0, "done": 50}}))  # 200 steps in 10 min
         (work / "checkpoint.json").write_text(json.dumps({"steps": 200, "dir": "ckpt-200"}))
     shutil.rmtree(store.unit_dir(gone))
     res = _cli("data", "status", "--suite", "tiny", "--root", str(root))
     assert res.exit_code == 0, res.output
     rows = {line.split()[0]: line for line in res.output.splitlines() if line.startswith("Hopper/")}
-    assert "in progress" in rows[running.key] and "sac 250/400 steps, checkpoint at 200" in rows[running.key]
-    assert "interrupted" in rows[killed.key] and "checkpoint at 200" in rows[killed.key]
+    assert "in progress" in rows[running.key] and "sac 250/400 steps, 20/min, ~7.5m left, checkpoint at 200" in rows[running.key]
+    assert "interrupted" in rows[killed.key] and "checkpoint at 200" in rows[killed.key] and "/min" not in rows[killed.key]
     assert "missing" in rows[gone.key]
     assert "tiny: 5 units: 2 built, 1 in progress, 1 interrupted, 1 missing" in res.output
+
+
+def test_progress_keeps_its_process_start_for_the_rate(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rate `data status` shows counts from this process's first report of a stage: later reports
+    keep it, a new stage or another process starts it again."""
+    from fsbench.builder import _write_progress, progress_rate, read_progress
+
+    store = Store(get_suite("tiny"), tmp_path / "tiny")
+    unit = store.suite.unit(TINY_KEYS[0])
+    store.work_dir(unit).mkdir(parents=True)
+    clock = iter([1000.0, 1030.0, 1120.0, 1200.0])
+    monkeypatch.setattr(builder, "time", SimpleNamespace(time=lambda: next(clock)))  # the builder's clock only
+    _write_progress(store, unit, "sac", 100, 1000)
+    _write_progress(store, unit, "sac", 130, 1000)
+    p = read_progress(store, unit)
+    assert p["since"] == {"time": 1000.0, "done": 100} and progress_rate(p) is None  # 30 s: too soon to tell
+    _write_progress(store, unit, "sac", 220, 1000)
+    assert progress_rate(read_progress(store, unit)) == pytest.approx(1.0)  # 120 steps in 120 s
+    _write_progress(store, unit, "rollouts", 0, 100)
+    assert read_progress(store, unit)["since"] == {"time": 1200.0, "done": 0}
 
 
 def test_cli_unknown_suite() -> None:

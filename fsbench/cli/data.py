@@ -99,7 +99,7 @@ def _where(store: Store, unit: Unit, manifest: dict[str, Any]) -> str:
 
 def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
     """(state, table row) of one unit for ``fsbench data status``."""
-    from fsbench.builder import checkpoint_steps, read_progress, unit_complete
+    from fsbench.builder import checkpoint_steps, progress_rate, read_progress, unit_complete
     from fsbench.imujoco_format import ImportedStore
 
     try:
@@ -120,6 +120,10 @@ def unit_row(store: Store, unit: Unit) -> tuple[str, list[str]]:
         stage = progress.get("stage", "?")
         if stage == "sac":
             detail = f"sac {progress.get('done', 0)}/{progress.get('total', '?')} steps"
+            rate = progress_rate(progress) if alive else None
+            if rate is not None:
+                left = max(0, int(progress.get("total", 0)) - int(progress.get("done", 0))) / rate
+                detail += f", {rate * 60:.0f}/min, ~{_fmt_duration(left)} left"
         else:
             detail = f"{stage} (sac done)"
         ckpt = checkpoint_steps(store, unit)
