@@ -89,22 +89,26 @@ def _pid_start(pid: int) -> int | None:
         return None
 
 
+_PROGRESS_SINCE: dict[str, tuple[str, dict[str, float | int]]] = {}
+"""Per unit work dir, the stage this process last reported and its first report of that stage (``since``)."""
+
+
 def _write_progress(store: Store, unit: Unit, stage: str, done: int, total: int) -> None:
     """Record the build's stage and who runs it (pid, its start time and host: how status tells a dead build).
 
     ``since`` keeps the time and count of this process's first report of the stage, so a reader can
-    tell the rate (:func:`progress_rate`) without a second look."""
+    tell the rate (:func:`progress_rate`) without a second look. It is kept in memory, not read back
+    from the file, so a record another process left behind never seeds this one's rate."""
     import socket
 
     pid, now = os.getpid(), time.time()
-    old = read_progress(store, unit) or {}
-    since = old.get("since") if old.get("pid") == pid and old.get("stage") == stage else None
-    if not (isinstance(since, dict) and isinstance(since.get("time"), (int, float))
-            and isinstance(since.get("done"), int)):
-        since = {"time": now, "done": int(done)}
-    atomic_write_json(store.work_dir(unit) / "progress.json",
+    work = store.work_dir(unit)
+    last = _PROGRESS_SINCE.get(str(work))
+    since = last[1] if last is not None and last[0] == stage else {"time": now, "done": int(done)}
+    _PROGRESS_SINCE[str(work)] = (stage, since)
+    atomic_write_json(work / "progress.json",
                       {"stage": stage, "done": int(done), "total": int(total), "time": now, "pid": pid,
-                       "pid_start": _pid_start(pid), "host": socket.gethostname(), "since": since})
+                       "pid_start": _pid_start(pid), "host": socket.gethostname(), "since": dict(since)})
 
 
 def progress_rate(progress: dict[str, Any], min_seconds: float = 60.0) -> float | None:

@@ -328,6 +328,10 @@ def test_progress_keeps_its_process_start_for_the_rate(tmp_path: Path, monkeypat
     store.work_dir(unit).mkdir(parents=True)
     clock = iter([1000.0, 1030.0, 1120.0, 1200.0])
     monkeypatch.setattr(builder, "time", SimpleNamespace(time=lambda: next(clock)))  # the builder's clock only
+    # A record an earlier process left (even one whose pid this process reuses) never seeds the rate.
+    (store.work_dir(unit) / "progress.json").write_text(json.dumps(
+        {"stage": "sac", "done": 50, "total": 1000, "time": 900.0, "pid": os.getpid(),
+         "since": {"time": 1.0, "done": 0}}))
     _write_progress(store, unit, "sac", 100, 1000)
     _write_progress(store, unit, "sac", 130, 1000)
     p = read_progress(store, unit)
