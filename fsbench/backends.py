@@ -235,6 +235,8 @@ class _Worker:
         child.close()
         self.task: int | None = None
         self.started = 0.0
+        self.ran = False
+        """Whether the worker ever began a task (sent "started"): one that dies before it died starting up."""
 
     def kill(self) -> None:
         """SIGKILL the worker and its process group (what its task started), then reap it."""
@@ -374,10 +376,15 @@ class LocalPool:
                 return "broken", f"the task's result could not be read: {_describe(exc)}"
             if reply[0] != "started":
                 return reply  # type: ignore[no-any-return]
-            worker.started = time.monotonic()
+            worker.started, worker.ran = time.monotonic(), True
         if not worker.process.is_alive():
             worker.process.join(timeout=5)
-            return "died", f"worker process died ({describe_exit(worker.process.exitcode)}) while running this task"
+            exit_ = describe_exit(worker.process.exitcode)
+            if not worker.ran:
+                return "died", (f"worker process died ({exit_}) before it began this task, while starting up or "
+                                f"unpickling it (its traceback is on stderr). fsbench's workers are spawned: a script "
+                                f"that starts them must keep its top-level code under `if __name__ == \"__main__\":`")
+            return "died", f"worker process died ({exit_}) while running this task"
         if self.timeout is not None and time.monotonic() - worker.started >= self.timeout:
             return "timeout", f"timed out after {self.timeout:g} s (its worker process was killed)"
         return None

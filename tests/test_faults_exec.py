@@ -177,6 +177,18 @@ def test_the_pool_attributes_each_death_and_hang_to_its_own_task() -> None:
                       5: "timed out after 4 s (its worker process was killed)", 6: "ValueError: boom"}
 
 
+def test_a_script_without_a_main_guard_is_told_why_its_workers_die(tmp_path: Path) -> None:
+    """Workers are spawned, so they import the script that started them: one that calls fsbench at its top
+    level (no ``if __name__ == "__main__":``) kills each worker before its task begins. The task's error
+    says so, instead of a bare "died while running this task"."""
+    script = tmp_path / "unguarded.py"
+    script.write_text("from fsbench.backends import run_local\n"
+                      "print('FAILED', run_local(abs, [(-1,)])[1][0])\n")
+    out = subprocess.run([sys.executable, str(script)], check=True, capture_output=True, text=True, timeout=120)
+    line = next(x for x in out.stdout.splitlines() if x.startswith("FAILED"))
+    assert "before it began this task" in line and 'if __name__ == "__main__":' in line, out.stdout
+
+
 def test_pool_workers_run_one_blas_thread_each() -> None:
     """Every worker's BLAS / OpenMP pools have one thread (:func:`fsbench.backends.one_thread_per_worker`):
     with NumPy's default of one OpenBLAS thread per core, two workers' rollouts ran 2.3x slower than one's."""
