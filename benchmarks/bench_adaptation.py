@@ -9,7 +9,7 @@ FLOPs counted (multiply-adds x 2; biases, activations, loss and Adam ignored):
 - ``W`` = weights of the Linear layers = obs*256 + 256*256 + 256*act (Hopper: 69,120); ``H`` = head weights.
 - forward: 2W per sample; full backward: 4W (input and weight gradients); so a training sample of
   Fine-Tuning costs 6W FLOPs, of Head Fine-Tuning 2W + 2H (backward stops at the head: weight gradient only).
-- matmul peak: 2 n^3 FLOPs for an (n, n) @ (n, n) product.
+- matmul peak: ``benchmarks/peak.py`` (best of square products, 2 n^3 FLOPs each).
 
     python benchmarks/bench_adaptation.py                   # 1 thread and torch's default thread count
     python benchmarks/bench_adaptation.py --threads 1 --shots 1,10 --epochs 5 --device cuda
@@ -42,6 +42,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from fsbench_methods import FineTuning, HeadFineTuning
+from peak import clock, matmul_peak, sync
 
 import fsbench
 from fsbench.method import PretrainContext, Support, method_config
@@ -52,30 +53,18 @@ STEPS = 1000
 """Steps per trajectory (one shot) in the imujoco and mini suites."""
 
 
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 def best_time(fn: Callable[[], object], repeats: int, device: str, warmup: bool = True) -> float:
     """Best wall-clock seconds of ``repeats`` calls (after one untimed warm-up call if ``warmup``)."""
     if warmup:
         fn()
-        _sync(device)
+        sync(device)
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
-        _sync(device)
+        sync(device)
         times.append(time.perf_counter() - start)
     return min(times)
-
-
-def matmul_peak(n: int, repeats: int, device: str) -> float:
-    """Measured float32 GFLOP/s of an (n, n) @ (n, n) matmul."""
-    a = torch.randn(n, n, device=device)
-    b = torch.randn(n, n, device=device)
-    return 2 * n**3 / best_time(lambda: a @ b, repeats, device) / 1e9
 
 
 def fake_trajectories(k: int, obs_dim: int, act_dim: int, seed: int) -> Trajectories:
@@ -93,7 +82,6 @@ def main() -> None:
     parser.add_argument("--threads", default=f"1,{torch.get_num_threads()}", help="comma-separated torch thread counts")
     parser.add_argument("--epochs", type=int, default=20, help="adaptation epochs (paper: 20)")
     parser.add_argument("--repeats", type=int, default=1, help="timed adaptations per setting (best is kept)")
-    parser.add_argument("--matmul", type=int, default=2048, help="n of the peak matmul")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batched", default="", help="comma-separated batch sizes B: add the batched mode")
     parser.add_argument("--minibatches", default="256", help="comma-separated adaptation minibatch sizes "
@@ -130,8 +118,8 @@ def main() -> None:
     torch.set_flush_denormal(True)  # as the runner's tasks (fsbench.runner.worker_torch_settings)
     for t in threads:
         torch.set_num_threads(t)
-        peak = matmul_peak(args.matmul, 3, args.device)
-        print(f"threads {t}: float32 matmul {args.matmul}^3 peak {peak:.1f} GFLOP/s")
+        peak = matmul_peak(args.device, timer=time.perf_counter)  # wall time at t threads, as the rows below
+        print(f"threads {t}: float32 matmul peak {peak:.1f} GFLOP/s (benchmarks/peak.py, wall time)")
         warm = Support(fake_trajectories(1, obs_dim, act_dim, 0), env.observation_space, env.action_space, 0)  # type: ignore[arg-type]
         for method in methods.values():
             adapt(method, warm)
@@ -153,23 +141,6 @@ def main() -> None:
                          flops["finetune"], max(args.repeats, 1), args.device, mb)
 
 
-def cpu_peak(device: str) -> float:
-    """Best float32 GFLOP/s of square matmuls (n = 512, 1024, 2048), in CPU time on a CPU (wall on a GPU)."""
-    clock = time.perf_counter if device.startswith("cuda") else time.process_time
-    best = 0.0
-    for n, reps in ((512, 20), (1024, 5), (2048, 2)):
-        a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-        out = torch.empty(n, n, device=device)
-        torch.mm(a, b, out=out)
-        for _ in range(reps):
-            _sync(device)
-            start = clock()
-            torch.mm(a, b, out=out)
-            _sync(device)
-            best = max(best, 2 * n**3 / max(clock() - start, 1e-9) / 1e9)
-    return best
-
-
 def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int, flops: int,
                  repeats: int, device: str, minibatch: int = 256) -> None:
     """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side,
@@ -181,7 +152,7 @@ def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list
     obs_dim, act_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])  # type: ignore[index]
     fused = BCConfig(epochs=epochs, batch_size=minibatch, fused_adam=True)
     gpu = device.startswith("cuda")
-    clock = time.perf_counter if gpu else time.process_time
+    now = clock(device)
     print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, minibatch {minibatch}, 1 thread; "
           f"{'wall' if gpu else 'CPU'} time, best of {repeats}; peak re-measured before each row")
     print(f"{'K':>3} {'path':<22} {'B':>3} {'wall s':>8} {'samples/s':>11} {'GFLOP/s':>8} {'% peak':>7} {'speed-up':>8}")
@@ -198,15 +169,15 @@ def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list
                 [copy.deepcopy(method.network) for _ in range(b)], [s.obs for s in ss[:b]],
                 [s.actions for s in ss[:b]], fused, list(range(b)))))
         for name, b, fn in rows:
-            peak = cpu_peak(device)
+            peak = matmul_peak(device)
             fn()  # warm-up (first-call costs, allocations)
-            _sync(device)
+            sync(device)
             best_cpu, best_wall = float("inf"), float("inf")
             for _ in range(repeats):
-                c0, w0 = clock(), time.perf_counter()
+                c0, w0 = now(), time.perf_counter()
                 fn()
-                _sync(device)
-                best_cpu, best_wall = min(best_cpu, clock() - c0), min(best_wall, time.perf_counter() - w0)
+                sync(device)
+                best_cpu, best_wall = min(best_cpu, now() - c0), min(best_wall, time.perf_counter() - w0)
             samples = b * epochs * k * STEPS / best_cpu
             gflops = samples * flops / 1e9
             baseline = baseline or samples

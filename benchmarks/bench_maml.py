@@ -39,36 +39,11 @@ import numpy as np
 import torch
 from fsbench_methods import MAML
 from fsbench_methods import maml as maml_module
+from peak import clock, matmul_peak, sync
 
 import fsbench
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
-
-
-def _sync(device: str) -> None:
-    if device.startswith("cuda"):
-        torch.cuda.synchronize()
-
-
-def clock(device: str):
-    """CPU time on a CPU (a shared machine's other processes do not count), wall time on a GPU."""
-    return time.perf_counter if device.startswith("cuda") else time.process_time
-
-
-def matmul_peak(device: str, n: int = 2048, repeats: int = 3) -> float:
-    """Best float32 GFLOP/s of an (n, n) @ (n, n) matmul (in :func:`clock` time)."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    out = torch.empty(n, n, device=device)
-    torch.mm(a, b, out=out)
-    best = float("inf")
-    now = clock(device)
-    for _ in range(repeats):
-        _sync(device)
-        start = now()
-        torch.mm(a, b, out=out)
-        _sync(device)
-        best = min(best, now() - start)
-    return 2 * n**3 / best / 1e9
 
 
 def old_sample(sampler: maml_module.TaskSampler, batch: int, generator: np.random.Generator,
@@ -150,13 +125,13 @@ def speed(args: argparse.Namespace) -> None:
     for _ in range(args.repeats):
         peak = max(peak, matmul_peak(args.device))
         for name, fn in steps.items():
-            _sync(args.device)
+            sync(args.device)
             start = now()
             for _ in range(args.steps):
                 fn()
-            _sync(args.device)
+            sync(args.device)
             best[name] = min(best[name], (now() - start) / args.steps)
-    print(f"float32 matmul 2048^3 peak {peak:.1f} GFLOP/s (best over the rounds); best of {args.repeats} rounds "
+    print(f"float32 matmul peak {peak:.1f} GFLOP/s (benchmarks/peak.py, best over the rounds); best of {args.repeats} rounds "
           f"of {args.steps} meta-steps each; {'wall' if args.device.startswith('cuda') else 'CPU'} time")
     for name, seconds in best.items():
         gflops = flops / seconds / 1e9

@@ -54,7 +54,6 @@ import platform
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -104,20 +103,6 @@ def update_flops(obs_dim: int, act_dim: int, batch: int = 256, hidden: tuple[int
     return 4 * actor - actor_first + 6 * critics - critic_first
 
 
-def matmul_peak(threads: int, size: int = 2048, repeats: int = 5,
-                clock: Callable[[], float] = time.perf_counter) -> float:
-    """GFLOP/s of a ``size``-square float32 ``torch.mm`` with ``threads`` threads, timed by ``clock``."""
-    import torch
-
-    torch.set_num_threads(threads)
-    a, b = torch.randn(size, size), torch.randn(size, size)
-    a @ b
-    t0 = clock()
-    for _ in range(repeats):
-        a @ b
-    return repeats * 2 * size ** 3 / (clock() - t0) / 1e9
-
-
 def learning_fraction(steps: int, learning_starts: int = 100) -> float:
     """Share of a run's env steps that also take a gradient step (none before ``learning_starts``)."""
     return max(0, steps - learning_starts) / steps
@@ -153,6 +138,7 @@ def _mlp_baddbmm(x: Any, params: Any) -> Any:
 def update_worker(sizes: list[int], repeats: int, retain: bool) -> dict[str, Any]:
     """CPU ms per update of N HalfCheetah-sized agents, old and new last layer interleaved (one process)."""
     import torch
+    from peak import matmul_peak
 
     from fsbench.sac import agents
     from fsbench.sac.agents import Batch, BatchedSAC
@@ -161,7 +147,7 @@ def update_worker(sizes: list[int], repeats: int, retain: bool) -> dict[str, Any
     torch.set_num_threads(1)
     if retain:
         retain_freed_memory()
-    peak = matmul_peak(1, size=1024, repeats=10, clock=time.process_time)
+    peak = matmul_peak()  # one thread, CPU time (benchmarks/peak.py)
     new_mlp = agents._mlp
     out: dict[str, Any] = {"peak": peak, "ms": {}}
     od, ad, bsz = 17, 6, 256
@@ -239,6 +225,7 @@ def main(argv: list[str] | None = None) -> None:
         return
 
     import torch
+    from peak import matmul_peak
 
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory(prefix="bench-sac-") as tmp:
@@ -256,8 +243,8 @@ def main(argv: list[str] | None = None) -> None:
             sb.append(bench_sb3(args.steps))
             for n in sizes:
                 batched[n].append(bench_batched(n, args.batched_steps, args.threads, args.device))
-        peak = matmul_peak(1) * args.threads
         torch.set_num_threads(1)
+        peak = matmul_peak() * args.threads  # the one-thread peak (benchmarks/peak.py) x threads
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load avg {load:.2f}; "
           f"torch {torch.__version__}, {torch.get_num_threads()} thread; python {sys.version.split()[0]}")
