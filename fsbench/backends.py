@@ -236,7 +236,7 @@ class _Worker:
         self.task: int | None = None
         self.started = 0.0
         self.ran = False
-        """Whether the worker ever began a task (sent "started"): one that dies before it died starting up."""
+        """Whether the worker ever began a task (sent "started"); one that dies before then died starting up."""
 
     def kill(self) -> None:
         """SIGKILL the worker and its process group (what its task started), then reap it."""
