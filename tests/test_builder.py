@@ -134,6 +134,7 @@ def test_trajectories_regenerate_identically_from_the_policy_file(built_tiny) ->
 # ------------------------------------------------------------------------------------------ ray backend
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_backend_builds_the_same_units(built_tiny, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     suite = get_suite("tiny")

@@ -287,6 +287,7 @@ def test_one_worker_survives_a_crash_a_segfault_and_a_hung_pretraining(built_tin
     assert all(cells[("finetune", MASS, k)].status == "ok" for k in (0, 1))
 
 
+@pytest.mark.xdist_group("ray")
 @pytest.mark.slow  # Ray's start-up: ~20 s on 2 cores
 def test_ray_backend_reports_a_dead_worker_and_goes_on(built_tiny: Any, tmp_path: Path) -> None:
     pytest.importorskip("ray")

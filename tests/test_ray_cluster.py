@@ -46,6 +46,7 @@ pytest.importorskip("ray")
 
 pytestmark = [
     pytest.mark.ray_cluster,
+    pytest.mark.xdist_group("ray"),  # with pytest -n: Ray's tests run one after another in one worker
     pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kills node processes through /proc"),
     pytest.mark.skipif(shutil.which("ray") is None and not (Path(sys.executable).parent / "ray").exists(),
                        reason="the ray CLI is not installed"),

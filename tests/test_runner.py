@@ -525,6 +525,7 @@ def test_a_failing_batch_fails_only_its_own_cells(built_tiny: Any, tmp_path: Pat
             assert "the whole batch fails" not in (batched.error or "")
 
 
+@pytest.mark.xdist_group("ray")
 def test_ray_backend_gives_the_same_losses(reference: Path, built_tiny: Any, tmp_path: Path) -> None:
     pytest.importorskip("ray")
     results = tmp_path / "ray.sqlite"
