@@ -64,13 +64,33 @@ class BuiltTiny:
 
 @pytest.fixture(scope="session")
 def built_tiny(tmp_path_factory: pytest.TempPathFactory, _fsbench_home) -> BuiltTiny:
-    """Build ``tiny`` with the local backend (workers=2) into a session temp dir (FSBENCH_HOME is private)."""
-    from fsbench.builder import build
+    """Build ``tiny`` with the local backend (workers=2) into a session temp dir (FSBENCH_HOME is private).
+
+    Under ``pytest -n N`` (pytest-xdist) the N worker processes share one build: the first to take the
+    lock in the run's common temp dir builds and writes its report beside the store, the others wait
+    for it and read it, so the ~20-50 s build is paid once per run, not once per process. Nothing
+    writes to ``root`` afterwards (tests that alter files work on a :meth:`BuiltTiny.copy`).
+    """
+    import dataclasses
+    import fcntl
+    import json
+    import os
+
+    from fsbench.builder import BuildReport, build
     from fsbench.suite import get_suite
 
-    root = tmp_path_factory.mktemp("built") / "tiny"
-    report = build(get_suite("tiny"), backend="local", workers=2, root=root, progress=False)
-    assert not report.failed, report.failed
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # xdist: .../pytest-N/popen-gwK
+    root, done = shared / "built-tiny" / "tiny", shared / "built-tiny" / "report.json"
+    root.parent.mkdir(exist_ok=True)
+    with open(shared / "built-tiny.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if the build fails
+        if done.exists():
+            report = BuildReport(**json.loads(done.read_text()))
+        else:
+            report = build(get_suite("tiny"), backend="local", workers=2, root=root, progress=False)
+            assert not report.failed, report.failed
+            done.write_text(json.dumps(dataclasses.asdict(report)))
     return BuiltTiny(root, report)
 
 
