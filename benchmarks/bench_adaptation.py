@@ -1,7 +1,7 @@
 """Adaptation throughput of the reference methods against the machine's float32 matmul peak.
 
 Times the one adaptation routine all five methods share (``PolicyMethod.adapt`` -> ``fsbench.training.fit``
-with the paper's protocol: 20 epochs, Adam, batch 256) on K = 1, 10, 25, 50 support trajectories of
+with the reference protocol: the paper's 20 epochs and Adam schedule, protocol 2's minibatch 8) on K = 1, 10, 25, 50 support trajectories of
 1000 steps, for Fine-Tuning (all parameters; Scratch, MAML and Multi-Task adapt the same way) and Head
 Fine-Tuning (head only), and a large square float32 matmul for the peak.
 
@@ -20,9 +20,9 @@ Timings are wall-clock best-of ``--repeats``; on a loaded machine they are noisy
 threads, can collapse (threads wait for preempted peers), which the 1-thread row makes visible.
 
 ``--batched B1,B2,...`` adds the batched path (:func:`fsbench.batched.adapt_many` on B deep copies
-of Fine-Tuning, B supports of K shots each; bitwise the one-task result), for the paper's Adam and
-for ``BCConfig(fused_adam=True)`` (torch's fused Adam kernel, via :func:`fsbench.batched.fit_batch`),
-next to the one-task path, all at 1 thread. Those rows report CPU time (``time.process_time``) as
+of Fine-Tuning, B supports of K shots each; bitwise the one-task result), with torch's default Adam
+(the protocol's) and with its fused Adam kernel (``adapt_fused_adam=true``: faster, float-close but
+not bitwise), next to the one-task path (default Adam), all at 1 thread. Those rows report CPU time (``time.process_time``) as
 well as wall time, against a peak also measured in CPU time right before each row: on a machine
 whose cores are shared, wall time counts other processes' time slices, CPU time does not.
 """
@@ -84,7 +84,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=1, help="timed adaptations per setting (best is kept)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batched", default="", help="comma-separated batch sizes B: add the batched mode")
-    parser.add_argument("--minibatches", default="256", help="comma-separated adaptation minibatch sizes "
+    parser.add_argument("--minibatches", default="8", help="comma-separated adaptation minibatch sizes "
                         "(the method's adapt_batch_size) of the batched mode's rows")
     args = parser.parse_args()
 
@@ -101,7 +101,8 @@ def main() -> None:
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, device {args.device}")
     print(f"{args.env}: obs {obs_dim}, act {act_dim}, W = {weights:,} weights (head {head:,}); FLOPs/sample: "
           f"finetune 6W = {flops['finetune']:,}, headft 2W+2H = {flops['headft']:,}; "
-          f"{args.epochs} epochs, batch 256, best of {args.repeats}")
+          f"{args.epochs} epochs, batch {FineTuning.Config().adapt_batch_size}, "
+          f"{'fused' if FineTuning.Config().adapt_fused_adam else 'default'} Adam, best of {args.repeats}")
     ctx = PretrainContext(
         suite="bench", env=args.env, base_env_id=f"fsbench/{args.env}-base-v0", fold=None, seed=0,
         device=args.device, cache_dir=Path(tempfile.gettempdir()), observation_space=env.observation_space,  # type: ignore[arg-type]
@@ -135,22 +136,25 @@ def main() -> None:
     if args.batched:
         torch.set_num_threads(1)
         for mb in [int(m) for m in args.minibatches.split(",")]:
-            method = FineTuning(method_config(FineTuning, {"adapt_epochs": args.epochs, "adapt_batch_size": mb}))
-            method.pretrain(ctx)
-            batched_mode(method, env, shots, [int(b) for b in args.batched.split(",")], args.epochs,
+            pair = []
+            for fused in ("false", "true"):
+                method = FineTuning(method_config(FineTuning, {"adapt_epochs": args.epochs, "adapt_batch_size": mb,
+                                                               "adapt_fused_adam": fused}))
+                method.pretrain(ctx)
+                pair.append(method)
+            batched_mode(pair[0], pair[1], env, shots, [int(b) for b in args.batched.split(",")], args.epochs,
                          flops["finetune"], max(args.repeats, 1), args.device, mb)
 
 
-def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int, flops: int,
-                 repeats: int, device: str, minibatch: int = 256) -> None:
+def batched_mode(method: FineTuning, fused: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int,
+                 flops: int, repeats: int, device: str, minibatch: int = 256) -> None:
     """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side,
-    at adaptation minibatch ``minibatch`` (``method``'s ``adapt_batch_size``). The FLOPs per sample do not
+    at adaptation minibatch ``minibatch`` (the methods' ``adapt_batch_size``; ``method`` with the default
+    Adam, ``fused`` the same with the fused Adam). The FLOPs per sample do not
     depend on it (an epoch is the same arithmetic in more, smaller steps), so samples/s compares costs."""
-    from fsbench.batched import adapt_many, fit_batch
-    from fsbench.training import BCConfig
+    from fsbench.batched import adapt_many
 
     obs_dim, act_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])  # type: ignore[index]
-    fused = BCConfig(epochs=epochs, batch_size=minibatch, fused_adam=True)
     gpu = device.startswith("cuda")
     now = clock(device)
     print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, minibatch {minibatch}, 1 thread; "
@@ -165,9 +169,8 @@ def batched_mode(method: FineTuning, env: gym.Env, shots: list[int], sizes: list
         for b in sizes:
             rows.append(("batched (adapt_many)", b,
                          lambda b=b, ss=supports: adapt_many([copy.deepcopy(method) for _ in range(b)], ss[:b])))
-            rows.append(("batched, fused Adam", b, lambda b=b, ss=supports: fit_batch(
-                [copy.deepcopy(method.network) for _ in range(b)], [s.obs for s in ss[:b]],
-                [s.actions for s in ss[:b]], fused, list(range(b)))))
+            rows.append(("batched, fused Adam", b,
+                         lambda b=b, ss=supports: adapt_many([copy.deepcopy(fused) for _ in range(b)], ss[:b])))
         for name, b, fn in rows:
             peak = matmul_peak(device)
             fn()  # warm-up (first-call costs, allocations)

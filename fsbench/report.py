@@ -63,17 +63,7 @@ def write_cell_files(rows: Sequence[dict[str, Any]], runs: Sequence[RunRecord], 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     full = [_derived(r) for r in rows]
-    used = {r["run_id"] for r in rows}
-    payload = {
-        "format": CELLS_FORMAT,
-        "schema_version": SCHEMA_VERSION,
-        "fsbench_version": __version__,
-        "lower_is_better": LOWER_IS_BETTER,
-        "provenance": {"header": list(header), "runs": [r.to_dict() for r in runs if r.run_id in used]},
-        "cells": full,
-    }
-    json_path = out / CELLS_JSON
-    json_path.write_text(json.dumps(payload, indent=1) + "\n")
+    json_path = write_cells_json(rows, runs, out / CELLS_JSON, header)
     csv_path = out / CELLS_CSV
     columns = list(full[0]) if full else []
     with csv_path.open("w", newline="") as fh:
@@ -82,6 +72,24 @@ def write_cell_files(rows: Sequence[dict[str, Any]], runs: Sequence[RunRecord], 
         for r in full:
             writer.writerow({k: json.dumps(v) if k in LIST_FIELDS and v is not None else v for k, v in r.items()})
     return [csv_path, json_path]
+
+
+def write_cells_json(rows: Sequence[dict[str, Any]], runs: Sequence[RunRecord], path: str | PathLike[str],
+                     header: Sequence[str] = ()) -> Path:
+    """Write one ``cells.json`` (the format :func:`load_results` reads) at ``path``: the rows with their
+    normalised scores, the schema version, ``lower_is_better`` and the provenance of the runs they name."""
+    used = {r["run_id"] for r in rows}
+    payload = {
+        "format": CELLS_FORMAT,
+        "schema_version": SCHEMA_VERSION,
+        "fsbench_version": __version__,
+        "lower_is_better": LOWER_IS_BETTER,
+        "provenance": {"header": list(header), "runs": [r.to_dict() for r in runs if r.run_id in used]},
+        "cells": [_derived(r) for r in rows],
+    }
+    out = Path(path)
+    out.write_text(json.dumps(payload, indent=1) + "\n")
+    return out
 
 
 def load_results(path: str | PathLike[str]) -> tuple[list[CellResult], list[RunRecord], str]:
@@ -476,4 +484,4 @@ def export_rows_of(cells: Sequence[CellResult], runs: Sequence[RunRecord]) -> li
 
 
 __all__ = ["append_to_leaderboard", "export_rows_of", "load_results", "render_report", "write_cell_files",
-           "write_figures", "write_report"]
+           "write_cells_json", "write_figures", "write_report"]

@@ -9,7 +9,7 @@ import csv
 import json
 import sqlite3
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import UTC, datetime
@@ -363,6 +363,17 @@ def sqlite_error(exc: sqlite3.Error, path: Path) -> DataError:
     return DataError(f"results database error ({text})", path)
 
 
+@dataclass(frozen=True)
+class MergeSummary:
+    """What :meth:`ResultsStore.merge` did: cells added, error cells replaced by ok ones, identical
+    cells skipped, runs added."""
+
+    added: int
+    replaced: int
+    identical: int
+    runs: int
+
+
 class ResultsStore:
     """An fsbench results database (SQLite, WAL mode) that several processes may write at once.
 
@@ -523,17 +534,20 @@ class ResultsStore:
             record = replace(record, run_id=new_run_id())
         if record.started_at is None:
             record = replace(record, started_at=utc_now())
-        row = record.to_dict()
-        row["method_config"] = json.dumps(row["method_config"], sort_keys=True, default=str)
-        row["package_versions"] = json.dumps(row["package_versions"], sort_keys=True)
-        cols = ", ".join(_RUN_COLUMNS)
-        marks = ", ".join(f":{c}" for c in _RUN_COLUMNS)
         try:
             with self._write() as conn:
-                conn.execute(f"INSERT INTO runs ({cols}) VALUES ({marks})", row)
+                self._insert_run(conn, record)
         except sqlite3.IntegrityError as exc:
             raise ValueError(f"run id {record.run_id!r} already exists in {self.path}") from exc
         return record.run_id
+
+    @staticmethod
+    def _insert_run(conn: sqlite3.Connection, record: RunRecord) -> None:
+        row = record.to_dict()
+        row["method_config"] = json.dumps(row["method_config"], sort_keys=True, default=str)
+        row["package_versions"] = json.dumps(row["package_versions"], sort_keys=True)
+        conn.execute(f"INSERT INTO runs ({', '.join(_RUN_COLUMNS)}) VALUES ({', '.join(f':{c}' for c in _RUN_COLUMNS)})",
+                     row)
 
     def finish_run(self, run_id: str, finished_at: str | None = None) -> None:
         """Stamp a run's end time (now by default)."""
@@ -567,19 +581,24 @@ class ResultsStore:
             if run is None:
                 raise KeyError(f"cell {result.key} names run {result.run_id!r}, which was never started")
             chash = result.config_hash if result.config_hash is not None else run["config_hash"]
-            row = result.to_dict()
-            row["config_hash"] = chash
-            for name in LIST_FIELDS:
-                if row[name] is not None:
-                    row[name] = json.dumps(list(row[name]))
-            cols = ", ".join(_CELL_COLUMNS)
-            marks = ", ".join(f":{c}" for c in _CELL_COLUMNS)
-            updates = ", ".join(f"{c} = excluded.{c}" for c in _CELL_COLUMNS if c not in KEY_FIELDS)
-            conn.execute(
-                f"INSERT INTO cells ({cols}) VALUES ({marks}) "
-                f"ON CONFLICT ({', '.join(KEY_FIELDS)}, config_hash) DO UPDATE SET {updates}",
-                row,
-            )
+            self._upsert(conn, result, chash)
+
+    @staticmethod
+    def _upsert(conn: sqlite3.Connection, result: CellResult, chash: str) -> None:
+        """Insert ``result`` under config hash ``chash``, replacing a row with the same key and hash."""
+        row = result.to_dict()
+        row["config_hash"] = chash
+        for name in LIST_FIELDS:
+            if row[name] is not None:
+                row[name] = json.dumps(list(row[name]))
+        cols = ", ".join(_CELL_COLUMNS)
+        marks = ", ".join(f":{c}" for c in _CELL_COLUMNS)
+        updates = ", ".join(f"{c} = excluded.{c}" for c in _CELL_COLUMNS if c not in KEY_FIELDS)
+        conn.execute(
+            f"INSERT INTO cells ({cols}) VALUES ({marks}) "
+            f"ON CONFLICT ({', '.join(KEY_FIELDS)}, config_hash) DO UPDATE SET {updates}",
+            row,
+        )
 
     def done_keys(self, method: str, config_hash: str, *, with_reward: bool = False) -> set[CellKey]:
         """Keys of the cells this method configuration finished with status ok (errors are retried).
@@ -631,6 +650,55 @@ class ResultsStore:
         if not given:
             return "", []
         return " WHERE " + " AND ".join(f"{k} = ?" for k in given), list(given.values())
+
+    def merge(self, cells: Sequence[CellResult], runs: Sequence[RunRecord]) -> MergeSummary:
+        """Add another store's (or a ``cells.json``'s) cells and the runs they name, in one transaction.
+
+        This is how a grid run in pieces (several machines, or sittings on machines that keep no disk
+        between them) becomes one store: each piece is committed or copied as a store or a
+        ``cells.json``, and ``fsbench merge`` folds them together. Nothing is silently overwritten:
+
+        - a run id already here must carry the same record (else :class:`DataError`: two different
+          runs under one id);
+        - a cell whose key and config hash are already here is skipped when it is identical; an
+          ``error`` cell here is replaced by the incoming ``ok`` one (a retried cell); any other
+          difference is a conflict, refused with the cell named, and nothing is written.
+        """
+        used = {c.run_id for c in cells}
+        by_id = {r.run_id: r for r in runs}
+        missing = sorted(used - set(by_id))
+        if missing:
+            raise DataError(f"cells name run {missing[0]!r}, which the source does not record", self.path)
+        existing_runs = {r.run_id: r for r in self.runs()}
+        for rid in sorted(used):
+            old = existing_runs.get(rid)
+            if old is not None and old.to_dict() != by_id[rid].to_dict():
+                raise DataError(f"run id {rid!r} is already in the store with another record; "
+                                "refusing to merge two different runs under one id", self.path)
+        existing = {(c.key, c.config_hash): c for c in self.cells()}
+        added, identical, replaced = [], 0, 0
+        for cell in cells:
+            chash = cell.config_hash if cell.config_hash is not None else by_id[cell.run_id].config_hash
+            cell = replace(cell, config_hash=chash)
+            old = existing.get((cell.key, chash))
+            if old is None:
+                added.append(cell)
+            elif old == cell:
+                identical += 1
+            elif old.status == "error" and cell.status == "ok":
+                added.append(cell)
+                replaced += 1
+            else:
+                raise DataError(f"cell {cell.key} (config {chash[:12]}) is already in the store with other "
+                                f"results ({old.status}, query loss {old.query_loss}; incoming {cell.status}, "
+                                f"{cell.query_loss}); refusing to merge conflicting results", self.path)
+        new_runs = [by_id[rid] for rid in sorted(used) if rid not in existing_runs]
+        with self._write() as conn:
+            for record in new_runs:
+                self._insert_run(conn, record)
+            for cell in added:
+                self._upsert(conn, cell, cell.config_hash or "")
+        return MergeSummary(added=len(added) - replaced, replaced=replaced, identical=identical, runs=len(new_runs))
 
     # -- export --------------------------------------------------------------------------------
 

@@ -35,20 +35,24 @@ class BCConfig:
     """Fractions of ``epochs`` after which the lr is multiplied by ``gamma`` (paper: 50 % and 75 %)."""
     gamma: float = 0.5
     """lr multiplier at each milestone (paper: halved)."""
-    batch_size: int = 256
-    """Minibatch size. The paper gives none; 256 is SB3 SAC's batch size, so a 1-shot support (1000
-    samples) gives 4 steps per epoch and 80 in all, a 50-shot support 196 per epoch."""
+    batch_size: int = 8
+    """Minibatch size. The paper gives none; 8 is what the pre-registered validation sweep on the
+    training folds chose (``sweeps/README.md``, protocol 2: 1.9x lower pooled query loss than 256, SB3
+    SAC's batch and protocol 1's choice). A 1-shot support (1000 samples) gives 125 steps per epoch and
+    2500 in all, a 50-shot support 6250 per epoch."""
     epoch_samples: int | None = None
     """At most this many samples per epoch: the first ``epoch_samples`` of the epoch's random
     permutation, so each epoch trains on a fresh random subset (``None``, or a value of at least the
     data's size: every sample, bitwise the loop without the option). Bounds the cost of a pass over a
     large pool (Multi-Task pretraining on big folds) without changing the schedule's shape."""
     fused_adam: bool = False
-    """Use torch's fused Adam kernel (one pass over the parameters, several times faster than the
-    default single-tensor Adam on a CPU). The same update up to float rounding, but not bitwise, and
-    BC's many Adam steps amplify rounding differences, so off by default: stored results keep the
-    default Adam's numbers. :func:`fsbench.batched.fit_batch` honours it too (bitwise equal to ``fit``
-    either way)."""
+    """Use torch's fused Adam kernel (one pass over the parameters, faster than the default
+    single-tensor Adam on a CPU: 1.1-1.5x for a whole adaptation at batch 8). The same update up to
+    float rounding, but not bitwise: the kernel rounds an element differently depending on its position
+    in the tensor, so :func:`fsbench.batched.fit_batch` with stacked parameters drifts from ``fit`` by an
+    ulp now and then, which BC's many steps amplify (~1e-6 relative in a query loss). Off by default,
+    so a cell's numbers never depend on how many cells were stacked with it; with the default Adam
+    ``fit_batch`` is bitwise ``fit``. A single network's pretraining (Multi-Task) is unaffected."""
 
     def __post_init__(self) -> None:
         if self.epoch_samples is not None and self.epoch_samples < 1:

@@ -1,7 +1,7 @@
 """Validation sweep of the adaptation minibatch size, on training-only variants (never evaluated).
 
 The paper's adaptation protocol (Setup: 20 epochs, Adam lr 1e-3 halved at 50 % and 75 %, weight decay
-1e-5) gives no batch size; fsbench uses 256, and the README's sensitivity check shows the choice
+1e-5) gives no batch size; protocol 1 used 256 (this sweep chose 8 for protocol 2), and the README's sensitivity check shows the choice
 matters (Fine-Tuning's 1-shot loss falls by 40 % at 64). That check ran on evaluation queries, so it
 cannot choose. The suite's training-only variants (``Suite.training_variants``, issue #14) are never
 evaluated, no task or query of the leaderboard is drawn from them, so they are where a protocol
@@ -90,7 +90,9 @@ def main() -> None:
         if (name, bs) in done:
             continue
         cls = load_method(name)
-        method = cls(method_config(cls, {"adapt_batch_size": str(bs)}))
+        # the default Adam, as when the committed rows were measured (protocol 1's optimiser; only the
+        # batch size varies between rows)
+        method = cls(method_config(cls, {"adapt_batch_size": str(bs), "adapt_fused_adam": "false"}))
         method.pretrain(pretrain_context(suite.name, args.env, store, spaces, fold=None, seed=0))
         t0 = time.process_time()
         tasks = [TaskKey(suite.name, v.key, k, seed) for v, k, seed in itertools.product(variants, shots, seeds)]

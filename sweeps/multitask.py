@@ -77,7 +77,10 @@ def main() -> None:
     for bs, wd in itertools.product(args.batch_sizes.split(","), args.weight_decays.split(",")):
         if (int(bs), float(wd)) in done:
             continue
-        overrides = {"pretrain_batch_size": bs, "pretrain_weight_decay": wd}
+        # protocol 1's optimiser and adaptation (the committed rows'); only the pretraining batch and
+        # weight decay vary between rows
+        overrides = {"pretrain_batch_size": bs, "pretrain_weight_decay": wd, "pretrain_fused_adam": "false",
+                     "adapt_batch_size": "256", "adapt_fused_adam": "false"}
         method = cls(method_config(cls, overrides))
         ctx = pretrain_context(suite.name, args.env, store, spaces, fold=args.fold, seed=args.seed,
                                training_tasks=lambda: list(tasks))

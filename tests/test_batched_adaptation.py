@@ -25,7 +25,8 @@ from fsbench.training import BCConfig, fit
 from fsbench.trajectories import Trajectories
 
 OBS, ACT, STEPS = 11, 3, 1000
-"""Hopper's sizes; 1000-step trajectories, so K = 1 has a partial last minibatch (1000 = 3 x 256 + 232)."""
+"""Hopper's sizes; 1000-step trajectories (at the default minibatch 8, 125 minibatches per shot and epoch;
+partial last minibatches are covered at batch 256 below: 700 = 2 x 256 + 188)."""
 OBS_SPACE = gym.spaces.Box(-np.inf, np.inf, (OBS,), np.float64)
 ACT_SPACE = gym.spaces.Box(-1.0, 1.0, (ACT,), np.float32)
 TEACHER_SEED = 7
@@ -92,7 +93,7 @@ def assert_same_adaptation(one, batched) -> None:
 def test_batched_equals_one_task(cls):
     method = pretrained(cls)
     assert batch_adaptable(method) and isinstance(method, BatchAdaptable)
-    supports = [support(1, 0), support(10, 1), support(0, 2), support(1, 3)]
+    supports = [support(1, 0), support(2, 1), support(0, 2), support(1, 3)]
     one = [copy.deepcopy(method) for _ in supports]
     for m, s in zip(one, supports, strict=True):
         m.adapt(s)
@@ -100,8 +101,8 @@ def test_batched_equals_one_task(cls):
     adapt_many(batched, supports)
     for a, b in zip(one, batched, strict=True):
         assert_same_adaptation(a, b)
-    # the schedule really ran: 4 minibatches per epoch at K = 1 (the last one partial), 40 at K = 10, none at 0
-    assert [m.fit_result.steps for m in batched] == [12, 120, 0, 12]
+    # the schedule really ran: 125 minibatches of 8 per epoch at K = 1, 250 at K = 2, none at 0
+    assert [m.fit_result.steps for m in batched] == [375, 750, 0, 375]
     assert batched[0].fit_result.lrs == [1e-3, 5e-4, 2.5e-4]
     query = [trajectories(2, 9000 + i).flat()[0] for i in range(len(supports))]
     query[2] = query[2][:1234]  # queries of different lengths in one batch
@@ -120,8 +121,9 @@ def test_batched_equals_one_task(cls):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("fused", [False, True])
 def test_fit_batch_equals_fit_over_seeds(seed, fused):
-    """The engine alone, with both Adam kernels: the same bits as ``fit`` per task, a partial last
-    minibatch (700 = 2 x 256 + 188) and unequal sizes in one call."""
+    """The engine alone, with both Adam kernels: the same bits as ``fit`` per task with the default Adam
+    (float-close with the fused one, see the next test), a partial last minibatch (700 = 2 x 256 + 188)
+    and unequal sizes in one call."""
     config = BCConfig(epochs=4, batch_size=256, fused_adam=fused, lr=3e-3, milestones=(0.5, 0.75))
     g = np.random.default_rng(seed)
     sizes = [700, 1000, 700]
@@ -131,10 +133,32 @@ def test_fit_batch_equals_fit_over_seeds(seed, fused):
     ref = [copy.deepcopy(n) for n in nets]
     ref_results = [fit(r, o, a, config, seed=seed * 10 + i) for i, (r, (o, a)) in enumerate(zip(ref, data, strict=True))]
     results = fit_batch(nets, [o for o, _ in data], [a for _, a in data], config, [seed * 10 + i for i in range(3)])
-    assert results == ref_results
+    if not fused:
+        assert results == ref_results
+    assert [r.steps for r in results] == [r.steps for r in ref_results]
+    np.testing.assert_allclose([r.losses for r in results], [r.losses for r in ref_results], rtol=1e-5)
     for r, n in zip(ref, nets, strict=True):
         for p, q in zip(r.parameters(), n.parameters(), strict=True):
-            assert torch.equal(p, q)
+            assert torch.equal(p, q) if not fused else torch.allclose(p, q, rtol=1e-5, atol=1e-7)
+
+
+def test_default_adam_is_bitwise_whatever_the_stack_over_many_small_steps():
+    """Why the default Adam is the default: over the protocol's many minibatch-8 steps, a network adapted
+    alone and the same network stacked with 2 others end bitwise equal with it; the fused kernel rounds
+    an element by its position in the (stacked) tensor and drifts (measured here: ~6e-8 after 250 steps),
+    so with it a cell's numbers would depend on how many cells the runner stacked beside it."""
+    g = np.random.default_rng(0)
+    obs = g.standard_normal((1000, OBS)).astype(np.float32)
+    act = np.tanh(g.standard_normal((1000, ACT))).astype(np.float32)
+    net = PolicyNetwork(OBS, ACT)
+    config = BCConfig(epochs=2)
+    assert (config.batch_size, config.fused_adam) == (8, False)
+    alone = copy.deepcopy(net)
+    fit(alone, obs, act, config, seed=3)
+    stacked = [copy.deepcopy(net) for _ in range(3)]
+    fit_batch(stacked, [obs] * 3, [act] * 3, config, [3] * 3)
+    for p, q in zip(alone.parameters(), stacked[0].parameters(), strict=True):
+        assert torch.equal(p, q)
 
 
 @pytest.mark.parametrize("cap", [None, 5000, 450, 256])

@@ -19,6 +19,7 @@ import fsbench  # noqa: F401  (registers the fsbench/* envs)
 from fsbench.method import Method, PretrainContext, Support, TrainingTask, method_config
 from fsbench.policy import PolicyNetwork
 from fsbench.rollouts import rollout
+from fsbench.training import BCConfig
 from fsbench.trajectories import Trajectories
 
 fsbench_methods = pytest.importorskip("fsbench_methods", reason="install the plugin: pip install -e methods --no-deps")
@@ -128,7 +129,11 @@ def test_config_is_a_documented_dataclass_with_paper_adaptation(name):
     assert [f.name for f in dataclasses.fields(cls.Config) if not docs.get(f.name)] == []
     cfg = method_config(cls, {"adapt_epochs": "20"})
     a = cfg.adaptation()
-    assert (a.epochs, a.lr, a.weight_decay, a.milestones, a.gamma, a.batch_size) == (20, 1e-3, 1e-5, (0.5, 0.75), 0.5, 256)
+    assert (a.epochs, a.lr, a.weight_decay, a.milestones, a.gamma, a.batch_size, a.fused_adam) == \
+        (20, 1e-3, 1e-5, (0.5, 0.75), 0.5, 8, False)  # protocol 2: batch 8 (sweeps/README.md), default Adam
+    assert method_config(cls, {}).adaptation() == BCConfig()  # one protocol: the methods' and fsbench's defaults
+    p1 = method_config(cls, {"adapt_batch_size": "256"}).adaptation()
+    assert (p1.batch_size, p1.fused_adam) == (256, False)  # protocol 1 stays one override away
     assert cls.uses_folds is (name in ("maml", "multitask"))
     assert isinstance(cls(cfg), Method)
 
@@ -149,7 +154,7 @@ def test_predict_contract_adapt_and_schedule(name, data, base_policy, tmp_path):
     pretrained = copy.deepcopy(method)  # what the runner does per task
     method.adapt(make_support(data))
     assert method.fit_result.lrs == [1e-3] * 10 + [5e-4] * 5 + [2.5e-4] * 5
-    assert method.fit_result.steps == 20  # 2 shots x 40 steps = 80 samples: one batch per epoch
+    assert method.fit_result.steps == 200  # 2 shots x 40 steps = 80 samples: 10 minibatches of 8 per epoch
     assert not np.array_equal(method.predict(obs), zero_shot)
     np.testing.assert_array_equal(pretrained.predict(obs), zero_shot)  # the copy is untouched
 

@@ -394,3 +394,52 @@ def test_trajectory_losses_roundtrip_exports(store: ResultsStore, tmp_path: Path
     with store.export_csv(tmp_path / "out.csv").open(newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [CellResult.from_dict(r) for r in rows] == store.cells()
+
+
+def _piece(path: Path, losses: dict[int, float], errors: tuple[int, ...] = (), run_id: str = "") -> str:
+    """A results store at ``path`` with one run and cells ``i -> loss`` (``errors``: error cells)."""
+    with ResultsStore(path) as s:
+        rid = s.start_run(make_run(run_id))
+        for i, loss in losses.items():
+            s.record(make_cell(make_key(i), rid, loss, "error" if i in errors else "ok"))
+        s.finish_run(rid)
+    return rid
+
+
+def test_merge_folds_pieces_into_one_store_through_cells_json(tmp_path: Path) -> None:
+    """Two pieces of a grid, one shipped as a cells.json (written by ``fsbench merge``), merge into one
+    store whose cells equal the pieces' own, with their runs; merging again adds nothing."""
+    from fsbench.cli import cli
+
+    a, b, js, dest = tmp_path / "a.sqlite", tmp_path / "b.sqlite", tmp_path / "b.json", tmp_path / "all.sqlite"
+    _piece(a, {0: 0.1, 1: 0.2})
+    _piece(b, {2: 0.3, 3: 0.4})
+    cli.main(args=["merge", str(b), "--into", str(js)], standalone_mode=False)
+    assert json.loads(js.read_text())["format"] and len(json.loads(js.read_text())["cells"]) == 2
+    cli.main(args=["merge", str(a), str(js), "--into", str(dest)], standalone_mode=False)
+    with ResultsStore(a) as sa, ResultsStore(b) as sb, ResultsStore(dest) as sd:
+        assert sd.cells() == sorted(sa.cells() + sb.cells(), key=lambda c: c.key.variant)
+        assert {r.run_id for r in sd.runs()} == {r.run_id for r in sa.runs() + sb.runs()}
+        again = sd.merge(sb.cells(), sb.runs())
+    assert (again.added, again.identical, again.runs) == (0, 2, 0)
+
+
+def test_merge_replaces_error_cells_and_refuses_conflicts(tmp_path: Path) -> None:
+    """An error cell is replaced by the same cell finished elsewhere; two different finished results for
+    one cell, or two records under one run id, are refused and nothing is written."""
+    dest, retry, other = tmp_path / "dest.sqlite", tmp_path / "retry.sqlite", tmp_path / "other.sqlite"
+    _piece(dest, {0: 0.1, 1: 0.2}, errors=(1,))
+    _piece(retry, {1: 0.25})
+    _piece(other, {0: 0.9, 5: 0.5})
+    with ResultsStore(dest) as sd, ResultsStore(retry) as sr, ResultsStore(other) as so:
+        done = sd.merge(sr.cells(), sr.runs())
+        assert (done.added, done.replaced) == (0, 1)
+        assert {c.key.variant: (c.status, c.query_loss) for c in sd.cells()} == \
+            {"massinc-100-torsogeom": ("ok", 0.1), "massinc-101-torsogeom": ("ok", 0.25)}
+        before = sd.cells()
+        with pytest.raises(DataError, match="conflicting results"):
+            sd.merge(so.cells(), so.runs())
+        assert sd.cells() == before  # the new cell 5 of the refused piece is not written either
+        run = sr.runs()[0]
+        with pytest.raises(DataError, match="another record"):
+            sd.merge(sr.cells(), [replace(run, command="something else")])

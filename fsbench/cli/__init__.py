@@ -2,7 +2,7 @@
 
 ``fsbench variants ...`` (variants.py), ``fsbench data ...`` (data.py), ``fsbench methods ...``
 (methods.py), ``fsbench run`` (run.py), ``fsbench leaderboard`` (leaderboard.py), ``fsbench report``
-(report.py), ``fsbench compare`` (compare.py). Every
+(report.py), ``fsbench compare`` (compare.py), ``fsbench merge`` (merge.py). Every
 :class:`~fsbench.errors.FsbenchError` is printed as a one-line error (exit code 2), without a traceback.
 """
 
@@ -25,6 +25,7 @@ _COMMANDS = {
     "gate": "fsbench.cli.gate:gate",
     "report": "fsbench.cli.report:report",
     "compare": "fsbench.cli.compare:compare",
+    "merge": "fsbench.cli.merge:merge",
 }
 
 

@@ -15,6 +15,6 @@ from fsbench_methods.mean import MeanAction
 from fsbench_methods.multitask import MultiTask
 from fsbench_methods.scratch import Scratch
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["MAML", "AdaptationConfig", "FineTuning", "HeadFineTuning", "MeanAction", "MultiTask", "PolicyMethod", "Scratch"]

@@ -41,11 +41,20 @@ class AdaptationConfig:
     adapt_milestones: tuple[float, ...] = ranged((0.5, 0.75), ge=0, le=1)
     """Fractions of the epochs after which the lr is halved (paper, Setup: 50 % and 75 %; 20 epochs ->
     lr 1e-3 in epochs 0-9, 5e-4 in 10-14, 2.5e-4 in 15-19)."""
-    adapt_batch_size: int = ranged(256, ge=1)
-    """Minibatch size (the paper gives none). 256 is SB3 SAC's batch size and BCConfig's default: a
-    1-shot support (1000 samples) gets 4 Adam steps per epoch, 80 in all; 50-shot gets 196 per epoch.
-    Full-batch would leave 1-shot with only 20 steps; much smaller batches multiply the step count
-    (and CPU time) at high shots."""
+    adapt_batch_size: int = ranged(8, ge=1)
+    """Minibatch size (the paper gives none). 8 is the choice of the pre-registered validation sweep
+    on the training folds (``sweeps/README.md``, protocol 2): the pooled geomean query loss of
+    Fine-Tuning and Scratch over 126 training-variant tasks was lowest at 8 (0.00781), with 4 (0.00820)
+    and 16 (0.00805) both above it and no larger batch within 3 %; protocol 1's 256 (SB3 SAC's batch)
+    scored 0.01453, 1.9x worse. A 1-shot support (1000 samples) gets 125 Adam steps per epoch, 2500 in
+    all; 50-shot 6250 per epoch. That costs ~4-5x protocol 1's adaptation CPU, bought for the accuracy.
+    ``--method-config adapt_batch_size=256`` reproduces protocol 1's adaptation (fsbench-methods 0.1.0)."""
+    adapt_fused_adam: bool = False
+    """Adapt with torch's fused Adam kernel (:attr:`fsbench.training.BCConfig.fused_adam`): 1.1-1.5x
+    faster adaptation at batch 8 on a CPU (``benchmarks/bench_adaptation.py --batched``), the same
+    update up to float rounding. Off by default: the kernel rounds an element differently depending on
+    where it falls in the (stacked) tensor, so a cell's numbers would depend on how many cells the runner
+    stacked with it (workers, memory budget, backend); with the default Adam they do not, bitwise."""
 
     def __post_init__(self) -> None:
         check_config(self)
@@ -53,7 +62,8 @@ class AdaptationConfig:
     def adaptation(self) -> BCConfig:
         """The adaptation schedule as a :class:`fsbench.training.BCConfig`."""
         return BCConfig(epochs=self.adapt_epochs, lr=self.adapt_lr, weight_decay=self.adapt_weight_decay,
-                        milestones=tuple(self.adapt_milestones), batch_size=self.adapt_batch_size)
+                        milestones=tuple(self.adapt_milestones), batch_size=self.adapt_batch_size,
+                        fused_adam=self.adapt_fused_adam)
 
 
 def glorot_network(obs_dim: int, act_dim: int, seed: int, device: str | torch.device = "cpu") -> PolicyNetwork:

@@ -488,16 +488,17 @@ class MAML(PolicyMethod):
         meta-validation loss, never on evaluation queries.
         """
 
-        meta_iterations: int = ranged(2000, ge=0)
+        meta_iterations: int = ranged(8000, ge=0)
         """The most outer (meta-optimiser) steps; the plateau rule stops earlier when the validation
         loss stops improving. The paper gives none. The old fixed 300 were far from converged (issue
-        #12: 1-shot Hopper query loss 0.057 -> 0.047 at 3000). The cap is a compute budget, and it
-        binds at the paper's meta-lr 0.001: on mini Hopper the validation loss still fell 2-9 % per
-        100 steps at 1500 (README, "Meta-Learning: stopping rule and sweep"). 2000 steps take about
-        2000 x 83-136 ms = 3-4.5 CPU-minutes per (env, fold, seed) on the 2-core reference machine
-        (``benchmarks/bench_maml.py``; the old step took 153-267 ms there), which is what the 33
-        pretrainings of the reference grid can afford there; the committed meta-training curves show
-        how far each run got. With more compute, raise it (``--method-config meta_iterations=5000``)."""
+        #12: 1-shot Hopper query loss 0.057 -> 0.047 at 3000), and so was protocol 1's cap of 2000: in
+        all 33 runs of its reference grid the validation loss still fell 9-20 % over the last 500
+        steps (``leaderboards/mini/maml_curves.md`` of fsbench-methods 0.1.0), so the cap, not the
+        plateau rule, ended every run. Protocol 2 (0.2.0) quadruples it; the plateau rule still stops
+        earlier where the curve flattens, and the committed curves show where each run stopped. 8000
+        steps cost 8000 x 83-225 ms = 11-30 CPU-minutes per (env, fold, seed) on one core
+        (``benchmarks/bench_maml.py``, by machine), the largest part of the reference grid.
+        ``meta_iterations=2000`` is protocol 1's cap."""
         meta_batch_size: int = ranged(100, ge=1)
         """Tasks per meta-batch (paper: 100)."""
         inner_lr: float = ranged(0.01, gt=0)

@@ -51,6 +51,10 @@ class MultiTask(PolicyMethod):
         pool (3 variants x 100 x 1000 steps; HalfCheetah's 2 pool 200k), so on those folds every epoch is
         still a full pass, bitwise what it was before the option, and pretraining costs the same
         (~15M samples, ~15k Adam steps at batch 1024) whatever the pool."""
+        pretrain_fused_adam: bool = True
+        """Pretrain with torch's fused Adam kernel (:attr:`fsbench.training.BCConfig.fused_adam`): the
+        same update up to float rounding, faster on a CPU. Protocol 2 (fsbench-methods 0.2.0) turns it
+        on; ``pretrain_fused_adam=false`` is protocol 1's default Adam (the Multi-Task sweep's setting)."""
 
     uses_folds = True
 
@@ -87,4 +91,4 @@ class MultiTask(PolicyMethod):
         cfg = self.config
         return BCConfig(epochs=cfg.pretrain_epochs, lr=cfg.pretrain_lr, weight_decay=cfg.pretrain_weight_decay,
                         milestones=tuple(cfg.pretrain_milestones), batch_size=cfg.pretrain_batch_size,
-                        epoch_samples=cfg.pretrain_epoch_samples)
+                        epoch_samples=cfg.pretrain_epoch_samples, fused_adam=cfg.pretrain_fused_adam)
