@@ -9,6 +9,16 @@ module per concept: ``variants`` -> ``suites``/``builder``/``store`` (policies a
 
 from __future__ import annotations
 
+import os as _os
+
+# MKL's conditional numerical reproducibility, strict mode, before torch runs its first matrix product
+# (MKL reads it once, at its first call; the runner's spawned workers inherit it). Without it MKL picks
+# small-matrix kernels by the operands' memory alignment, so a minibatch gathered into a fresh tensor and
+# the same rows viewed inside a stacked batch can round differently (measured: the batched cell engine
+# drifted from the one-task path by 1e-6 relative in one tiny-suite cell at minibatch 8, on partial
+# minibatches of 2 rows). A value the user set is kept. See README "One cell engine".
+_os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
 __version__ = "0.1.0"
 
 from typing import Any

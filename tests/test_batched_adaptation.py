@@ -9,6 +9,9 @@ the batched path is bitwise the one-task path (parameters, per-epoch losses, lrs
 from __future__ import annotations
 
 import copy
+import os
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -256,3 +259,17 @@ def test_a_subclass_overriding_adapt_alone_is_adapted_one_task_at_a_time() -> No
     assert batch_adaptable(FineTuning) and batch_adaptable(Scratch)
     assert not batch_adaptable(OwnAdapt) and not batch_adaptable(OwnPredict)
     assert batch_adaptable(Both)
+
+
+def test_importing_fsbench_turns_on_mkl_strict_reproducibility_unless_the_user_chose():
+    """MKL picks small-matrix kernels by operand alignment unless its strict CNR mode is on, and the
+    batched engine's stacked views are aligned differently from the one-task path's fresh tensors (the
+    runner tests caught a 1e-6 drift on a 2-row minibatch); ``import fsbench`` sets ``MKL_CBWR`` before
+    torch's first product, spawned workers inherit it, and a value the user exported is kept."""
+    code = "import os, fsbench; print(os.environ['MKL_CBWR'])"
+    env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "AUTO,STRICT"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "MKL_CBWR": "COMPATIBLE"}, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.strip() == "COMPATIBLE"
