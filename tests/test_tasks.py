@@ -141,7 +141,9 @@ def test_folds_put_every_variant_in_exactly_its_own_category(name: str) -> None:
             assert f.env == env and f.test
             assert all(v.category == f.category and v.env == env for v in f.test)
             assert all(v.category != f.category for v in f.train)
-            assert {v.key for v in f.train} == env_variants - {v.key for v in f.test}
+            # training: the other categories' evaluation variants and training-only variants, never the held-out category's
+            training_only = {v.key for v in suite.training_variants if v.env == env and v.category != f.category}
+            assert {v.key for v in f.train} == (env_variants - {v.key for v in f.test}) | training_only
 
 
 def test_mini_halfcheetah_has_no_friction_fold() -> None:
