@@ -7,6 +7,7 @@ variants each method still lacks, so the next piece to run is plain::
 
     python tools/grid_pieces.py                   # leaderboards/mini/pieces/*.json against mini
     python tools/grid_pieces.py --pieces DIR --methods finetune,maml
+    python tools/grid_pieces.py --commands        # also print the commands of the missing pieces
 
 Exit status 0 when every cell is in, none is an error and each method's cells share one config hash
 (pieces run with different ``--method-config`` are not one grid); 1 otherwise. Reads JSON only.
@@ -38,18 +39,53 @@ def expected_cells(split: dict, methods: list[str]) -> set[tuple[str, str, str, 
     return cells
 
 
+MAML_PER_PIECE = 2
+"""Evaluation variants (folds) per Meta-Learning piece: 2 x 3 seeds = 6 pretrainings of up to 8000
+meta-steps, three full rounds on two workers, short enough to finish and commit within a session."""
+
+RUN = "fsbench run --shots 0,1,10,25,50 --seeds 3 --episodes 5 --workers 2"
+"""The reference grid's settings (README, "Reference results")."""
+
+
+def piece_commands(missing: dict[tuple[str, str], set[str]], fold_of: dict[tuple[str, str], str],
+                   pieces: Path) -> list[str]:
+    """Shell commands that run and merge the pieces still missing, one ``ENV-METHOD[-FOLDS]`` each: a whole
+    env where none of its variants is in, else its missing variants; Meta-Learning in pairs of folds,
+    with a longer per-task limit and its curves kept beside the cells (``tools/maml_curves.py --curves``)."""
+    lines = []
+    for (env, method), variants in sorted(missing.items()):
+        ordered = sorted(variants, key=lambda v: fold_of[(env, v)])
+        whole = len(variants) == sum(1 for e, _ in fold_of if e == env)
+        size = MAML_PER_PIECE if method == "maml" else len(ordered)
+        for i in range(0, len(ordered), size):
+            part = ordered[i:i + size]
+            folds = [fold_of[(env, v)] for v in part]
+            name = f"{env}-{method}" + ("" if whole and method != "maml" else "-" + "-".join(folds))
+            select = "" if whole and method != "maml" else " --variants " + ",".join(f"{env}/{v}" for v in part)
+            limit = " --timeout 7200" if method == "maml" else ""
+            lines.append(f"{RUN} --method {method} --envs {env}{select}{limit} --results results/v2-{name}.sqlite")
+            lines.append(f"fsbench merge results/v2-{name}.sqlite --into {pieces}/{name}.json")
+            if method == "maml":
+                lines.append(f"python tools/maml_curves.py --envs {env} --folds {','.join(folds)} "
+                             f"--curves {pieces}/curves/{name}.json")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pieces", type=Path, default=Path("leaderboards/mini/pieces"))
     parser.add_argument("--split", type=Path, default=Path("fsbench/splits/mini.json"))
     parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--commands", action="store_true", help="print the commands of the missing pieces")
     args = parser.parse_args(argv)
     split = json.loads(args.split.read_text())
     methods = [m for m in args.methods.split(",") if m]
     want = expected_cells(split, methods)
     have: dict[tuple[str, str, str, int, int], str] = {}
     hashes: dict[str, set[str]] = defaultdict(set)
-    for path in sorted(args.pieces.glob("*.json")):
+    fold_of = {(env, key.split("/", 1)[1]): fold for env, folds in split["folds"].items()
+               for fold, part in folds.items() for key in part["test"]}
+    for path in sorted(args.pieces.glob("*.json")):  # curves/ holds the MAML pieces' curves
         for c in json.loads(path.read_text())["cells"]:
             have[(c["method"], c["env"], c["variant"], int(c["shots"]), int(c["seed"]))] = c["status"]
             hashes[c["method"]].add(c["config_hash"])
@@ -72,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{method}: cells of {len(found)} configurations ({', '.join(found)}): rerun the odd pieces")
     done = sum(g["ok"] for g in by_group.values())
     print(f"{done} of {len(want)} cells finished ok in {args.pieces}")
+    if args.commands and missing:
+        print("\n# the missing pieces (run from a clean checkout of one commit; commit each piece's files):")
+        print("\n".join(piece_commands(missing, fold_of, args.pieces)))
     return 0 if done == len(want) and not mixed else 1
 
 

@@ -14,6 +14,14 @@ reference leaderboard,
   per env, one line per fold and seed.
 
     python tools/maml_curves.py --out leaderboards/mini      # after the reference grid ran
+
+A grid run in pieces over several sessions cannot count on the cache surviving until the end (it
+lives in the data home, not the repository), so each Meta-Learning piece keeps its curves beside its
+cells, and the final figure is drawn from those files::
+
+    python tools/maml_curves.py --envs Hopper --folds joint,length \
+        --curves leaderboards/mini/pieces/curves/Hopper-maml-joint-length.json      # after a piece
+    python tools/maml_curves.py --from leaderboards/mini/pieces/curves/*.json --out leaderboards/mini
 """
 
 from __future__ import annotations
@@ -32,7 +40,8 @@ from fsbench.store import Store
 from fsbench.suite import get_suite
 
 
-def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu") -> list[dict]:
+def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu",
+           envs: set[str] | None = None, folds: set[str] | None = None) -> list[dict]:
     """The curve of every MAML pretraining of a ``seeds``-seed grid over the suite, from the cache.
 
     A cache entry's name hashes the data of its job (:attr:`fsbench.runner.RunPlan.job_data`); stores
@@ -55,6 +64,8 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
     older = {env: [whole, run_hash((env,))] for env in suite.envs}  # the suite in one run, or this env alone
     out = []
     for job in plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), methods):
+        if (envs and job.env not in envs) or (folds and job.fold not in folds):
+            continue
         hashes = [store.dataset_hash(units_of(suite, [job])), *older[job.env]]
         paths = [root / f"{job.cache_name(h, device)}.pkl" for h in hashes]
         path = next((p for p in paths if pretrain_cache.usable(p, name="maml", config_hash=desc.config_hash)), None)
@@ -68,12 +79,31 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
     return out
 
 
+def from_files(paths: list[Path]) -> list[dict]:
+    """Curves from files written by ``--curves`` (one per piece), in grid order; the same (env, fold,
+    seed) in two files must be the same curve."""
+    seen: dict[tuple[str, str, int], dict] = {}
+    for path in paths:
+        for c in json.loads(path.read_text()):
+            key = (c["env"], c["fold"], int(c["seed"]))
+            if key in seen and seen[key] != c:
+                raise SystemExit(f"{path}: {key} differs from an earlier file's curve: pieces of two runs")
+            seen[key] = c
+    return [seen[k] for k in sorted(seen, key=lambda k: (k[0], k[1], k[2]))]
+
+
+def _marks(rows: list[dict]) -> list[int]:
+    """The steps the table shows: every 500 up to protocol 1's 2000, then 2000 apart up to the longest run."""
+    longest = max(c["steps"] for c in rows)
+    return [0, 500, 1000, 1500, 2000] if longest <= 2000 else [0, 500, 1000, 2000, *range(4000, longest + 1, 2000)]
+
+
 def _mean_val(c: dict) -> np.ndarray:
     return np.asarray(c["val_losses"], dtype=np.float64).mean(axis=1)
 
 
 def table(rows: list[dict]) -> str:
-    marks = [0, 500, 1000, 1500, 2000]
+    marks = _marks(rows)
     lines = ["| env | fold | seed | steps run | kept step | " + " | ".join(f"val @ {m}" for m in marks)
              + " | change over the last 500 steps |", "|" + "---|" * (6 + len(marks))]
     for c in rows:
@@ -110,15 +140,33 @@ def figure(rows: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
+def _names(text: str | None) -> set[str] | None:
+    return set(text.split(",")) if text else None
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", default="mini")
     ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--out", type=Path, help="write maml_curves.{json,md,png,svg} here")
+    ap.add_argument("--curves", type=Path, help="write only the curves JSON to this file (one grid piece)")
+    ap.add_argument("--envs", help="comma-separated envs to read from the cache (default: all)")
+    ap.add_argument("--folds", help="comma-separated folds (categories) to read from the cache (default: all)")
+    ap.add_argument("--from", dest="sources", type=Path, nargs="+", help="read curves from --curves files, not the cache")
     args = ap.parse_args()
-    rows = curves(args.suite, args.seeds, {})
+    if (args.out is None) == (args.curves is None):
+        raise SystemExit("give one of --out (the leaderboard's files) and --curves (one piece's JSON)")
+    if args.sources:
+        rows = from_files(args.sources)
+    else:
+        rows = curves(args.suite, args.seeds, {}, envs=_names(args.envs), folds=_names(args.folds))
     if not rows:
         raise SystemExit(f"no MAML pretraining of suite {args.suite} in {data_home() / 'pretrained'}: run the grid first")
+    if args.curves is not None:
+        args.curves.parent.mkdir(parents=True, exist_ok=True)
+        args.curves.write_text(json.dumps(rows) + "\n")
+        print(table(rows))
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "maml_curves.json").write_text(json.dumps(rows) + "\n")
     md = table(rows)

@@ -1,0 +1,111 @@
+"""The maintainers' tools: ``tools/grid_pieces.py`` (what the committed grid pieces hold against the
+split's grid) and ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def tool():
+    return _load("grid_pieces")
+
+
+@pytest.fixture(scope="module")
+def curves_tool():
+    return _load("maml_curves")
+
+
+def _cell(shots: int, status: str = "ok", config_hash: str = "aaaa") -> dict:
+    return {"method": "finetune", "env": "Hopper", "variant": "massinc-200-torsogeom", "shots": shots, "seed": 0,
+            "status": status, "config_hash": config_hash}
+
+
+def _write(tmp_path: Path, cells: list[dict]) -> tuple[Path, Path]:
+    split = {"folds": {"Hopper": {"mass": {"test": ["Hopper/massinc-200-torsogeom"], "train": []}}},
+             "shots": [0, 1], "seeds": [0]}
+    (tmp_path / "split.json").write_text(json.dumps(split))
+    pieces = tmp_path / "pieces"
+    pieces.mkdir(exist_ok=True)
+    (pieces / "Hopper-finetune.json").write_text(json.dumps({"cells": cells}))
+    return tmp_path / "split.json", pieces
+
+
+def _run(tool, split: Path, pieces: Path) -> int:
+    return tool.main(["--split", str(split), "--pieces", str(pieces), "--methods", "finetune"])
+
+
+def test_a_grid_is_complete_only_when_every_cell_is_ok(tool, tmp_path, capsys):
+    split, pieces = _write(tmp_path, [_cell(0)])
+    assert _run(tool, split, pieces) == 1
+    assert "massinc-200-torsogeom" in capsys.readouterr().out.splitlines()[1]  # still missing its 1-shot cell
+    _write(tmp_path, [_cell(0), _cell(1, status="error")])
+    assert _run(tool, split, pieces) == 1  # an error cell is not finished
+    _write(tmp_path, [_cell(0), _cell(1)])
+    assert _run(tool, split, pieces) == 0
+    assert "2 of 2 cells finished ok" in capsys.readouterr().out
+
+
+def test_cells_of_two_configurations_are_not_one_grid(tool, tmp_path, capsys):
+    split, pieces = _write(tmp_path, [_cell(0), _cell(1, config_hash="bbbb")])
+    assert _run(tool, split, pieces) == 1
+    assert "2 configurations (aaaa, bbbb)" in capsys.readouterr().out
+
+
+def _curve(fold: str, seed: int, steps: int, scale: float = 1.0) -> dict:
+    val_steps = list(range(0, steps + 1, 100))
+    return {"env": "Hopper", "fold": fold, "seed": seed, "train_variants": [], "steps": steps, "best_step": steps,
+            "val_shots": [1, 10], "val_steps": val_steps,
+            "val_losses": [[scale / (1 + s), 2 * scale / (1 + s)] for s in val_steps], "train_losses": []}
+
+
+def test_piece_curve_files_join_in_grid_order_and_refuse_two_different_runs(curves_tool, tmp_path):
+    a, b = tmp_path / "a.curves.json", tmp_path / "b.curves.json"
+    a.write_text(json.dumps([_curve("mass", 1, 300), _curve("mass", 0, 300)]))
+    b.write_text(json.dumps([_curve("joint", 0, 300), _curve("mass", 0, 300)]))  # one curve in both files
+    rows = curves_tool.from_files([a, b])
+    assert [(c["fold"], c["seed"]) for c in rows] == [("joint", 0), ("mass", 0), ("mass", 1)]
+    b.write_text(json.dumps([_curve("mass", 0, 300, scale=2.0)]))
+    with pytest.raises(SystemExit, match="differs"):
+        curves_tool.from_files([a, b])
+
+
+def test_the_curve_table_follows_runs_past_protocol_1s_2000_steps(curves_tool):
+    short = curves_tool.table([_curve("mass", 0, 2000)])
+    assert "val @ 2000 | change" in short and "val @ 4000" not in short
+    long = curves_tool.table([_curve("mass", 0, 8000)])
+    assert "val @ 8000 | change" in long
+    row = long.splitlines()[-1].split(" | ")
+    assert row[3:5] == ["8000", "8000"]
+    assert row[-1].strip(" |") == f"{(1 / 8001) / (1 / 7501) - 1:+.1%}"  # the last 500 steps' change
+
+
+def test_missing_pieces_become_commands_whole_envs_or_their_missing_folds_maml_in_pairs(tool):
+    fold_of = {("Hopper", "massinc-200-torsogeom"): "mass", ("Hopper", "jointdec-50-thighjoint"): "joint",
+               ("Hopper", "lengthdec-50-footgeom"): "length"}
+    pieces = Path("leaderboards/mini/pieces")
+    lines = tool.piece_commands({("Hopper", "scratch"): {v for _, v in fold_of},
+                                 ("Hopper", "headft"): {"lengthdec-50-footgeom"},
+                                 ("Hopper", "maml"): {v for _, v in fold_of}}, fold_of, pieces)
+    runs = [line for line in lines if line.startswith("fsbench run")]
+    assert [r.split("--results ")[1] for r in runs] == [
+        "results/v2-Hopper-headft-length.sqlite", "results/v2-Hopper-maml-joint-length.sqlite",
+        "results/v2-Hopper-maml-mass.sqlite", "results/v2-Hopper-scratch.sqlite"]
+    assert "--variants Hopper/lengthdec-50-footgeom --results" in runs[0]
+    assert "--variants Hopper/jointdec-50-thighjoint,Hopper/lengthdec-50-footgeom --timeout 7200" in runs[1]
+    assert "--variants" not in runs[3] and "--timeout" not in runs[3]
+    assert f"--folds joint,length --curves {pieces}/curves/Hopper-maml-joint-length.json" in "\n".join(lines)
+    assert sum(line.startswith("fsbench merge") for line in lines) == 4
