@@ -25,18 +25,16 @@ METHODS = ("finetune", "headft", "scratch", "mean", "multitask", "maml")
 """The reference grid's methods: the paper's five and the trivial ``mean`` floor."""
 
 
+def evaluation_folds(split: dict) -> dict[tuple[str, str], str]:
+    """Each evaluation ``(env, variant)`` of the split manifest and the fold (category) it is tested in."""
+    return {(env, key.split("/", 1)[1]): fold for env, folds in split["folds"].items()
+            for fold, part in folds.items() for key in part["test"]}
+
+
 def expected_cells(split: dict, methods: list[str]) -> set[tuple[str, str, str, int, int]]:
     """Every (method, env, variant, shots, seed) cell of the grid over the split's evaluation variants."""
-    cells = set()
-    for env, folds in split["folds"].items():
-        for fold in folds.values():
-            for key in fold["test"]:
-                variant = key.split("/", 1)[1]
-                for method in methods:
-                    for shots in split["shots"]:
-                        for seed in split["seeds"]:
-                            cells.add((method, env, variant, int(shots), seed))
-    return cells
+    return {(method, env, variant, int(shots), int(seed)) for env, variant in evaluation_folds(split)
+            for method in methods for shots in split["shots"] for seed in split["seeds"]}
 
 
 MAML_PER_PIECE = 2
@@ -83,8 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     want = expected_cells(split, methods)
     have: dict[tuple[str, str, str, int, int], str] = {}
     hashes: dict[str, set[str]] = defaultdict(set)
-    fold_of = {(env, key.split("/", 1)[1]): fold for env, folds in split["folds"].items()
-               for fold, part in folds.items() for key in part["test"]}
+    fold_of = evaluation_folds(split)
     for path in sorted(args.pieces.glob("*.json")):  # curves/ holds the MAML pieces' curves
         for c in json.loads(path.read_text())["cells"]:
             have[(c["method"], c["env"], c["variant"], int(c["shots"]), int(c["seed"]))] = c["status"]

@@ -80,8 +80,8 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
 
 
 def from_files(paths: list[Path]) -> list[dict]:
-    """Curves from files written by ``--curves`` (one per piece), in grid order; the same (env, fold,
-    seed) in two files must be the same curve."""
+    """Curves from files written by ``--curves`` (one per piece), sorted by (env, fold, seed); the same
+    (env, fold, seed) in two files must be the same curve."""
     seen: dict[tuple[str, str, int], dict] = {}
     for path in paths:
         for c in json.loads(path.read_text()):
@@ -89,7 +89,7 @@ def from_files(paths: list[Path]) -> list[dict]:
             if key in seen and seen[key] != c:
                 raise SystemExit(f"{path}: {key} differs from an earlier file's curve: pieces of two runs")
             seen[key] = c
-    return [seen[k] for k in sorted(seen, key=lambda k: (k[0], k[1], k[2]))]
+    return [seen[k] for k in sorted(seen)]
 
 
 def _marks(rows: list[dict]) -> list[int]:
