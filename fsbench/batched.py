@@ -21,12 +21,12 @@ from torch import nn
 from fsbench.method import Support
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
-from fsbench.training import BCConfig, FitResult, optimizer, step_schedule
+from fsbench.training import BCConfig, FitResult, lr_schedule, optimizer, step_schedule
 
 ADAM_CHUNK = 1 << 16
-"""Elements per optimiser tensor in :func:`fit_batch`. The flat parameter buffer is handed to Adam
-as slices of this size, so its single-tensor step (eight elementwise passes) works on each slice
-while it sits in the core's L2 cache; Adam is elementwise, so slicing changes no bit."""
+"""Elements per optimiser tensor when :func:`fit_batch` runs torch's fused Adam
+(:attr:`fsbench.training.BCConfig.fused_adam`) over the flat parameter buffer; the default Adam is
+:class:`FlatAdam`, one in-place step over the whole buffer."""
 
 PREDICT_ROWS = 1 << 20
 """Rows (tasks x observations) per stacked forward in :func:`predict_stacked` (bounds its memory:
@@ -134,6 +134,57 @@ class _Workspace:
         self.sq = torch.empty(b, **kw)
 
 
+FLAT_ADAM_CHUNK = 1 << 19
+"""Elements per slice that :class:`FlatAdam` runs its eight kernels over before moving to the next: its
+six arrays of a slice (12 MiB) stay in the last-level cache between kernels. Measured 2026-12-22 (one
+thread, the other core busy, 32 MiB L3): 2.0-2.9 ns per weight and step from 8 to 64 stacked Hopper
+networks, against 2.0-3.8 for one pass over the whole buffer and 2.4-3.8 for 64k-element slices."""
+
+
+class FlatAdam(torch.optim.Optimizer):
+    """torch's default (single-tensor) Adam with L2 weight decay, stepping one flat buffer in place.
+
+    ``torch.optim.Adam`` without ``fused`` / ``foreach`` allocates three temporaries per tensor and
+    step (the decayed gradient, ``sqrt(v)``, the denominator) and runs its Python loop once per
+    tensor. At the small minibatches of protocol 2 (8 samples) Adam is most of a batched step and is
+    bound by memory traffic, not arithmetic (``benchmarks/bench_adaptation.py``, README "Speed"), so
+    this runs the same kernels in the same order -- ``add(grad, param, alpha=wd)``, ``lerp_``,
+    ``mul_`` + ``addcmul_``, ``sqrt``, ``div_`` + ``add_(eps)``, ``addcdiv_`` with the same Python
+    scalars (bias corrections from a float step count, as torch computes them) -- into two preallocated
+    buffers, once over all tasks' parameters. Elementwise, so the bits are torch's Adam's on each task's
+    tensors (``tests/test_batched_adaptation.py::test_flat_adam_is_torch_adam``). The lr is read from
+    ``param_groups`` every step, so torch's lr schedulers drive it as they drive ``Adam``.
+    """
+
+    def __init__(self, flat: torch.Tensor, grad: torch.Tensor, lr: float, weight_decay: float = 0.0,
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, chunk: int = FLAT_ADAM_CHUNK):
+        leaf = flat.detach().requires_grad_()
+        leaf.grad = grad
+        super().__init__([leaf], {"lr": lr, "betas": betas, "eps": eps, "weight_decay": weight_decay})
+        self.steps = 0
+        state = [flat, grad, torch.zeros_like(flat), torch.zeros_like(flat), torch.empty_like(flat), torch.empty_like(flat)]
+        self._slices = [tuple(t[start:start + chunk] for t in state) for start in range(0, flat.numel(), chunk)]
+
+    @torch.no_grad()
+    def step(self, closure: None = None) -> None:  # type: ignore[override]
+        if closure is not None:
+            raise ValueError("FlatAdam.step takes no closure")
+        group = self.param_groups[0]
+        lr, (beta1, beta2), eps, wd = group["lr"], group["betas"], group["eps"], group["weight_decay"]
+        self.steps += 1
+        step = float(self.steps)  # torch keeps a float32 step tensor and reads it back as a float
+        bias_correction1 = 1 - beta1 ** step
+        bias_correction2_sqrt = (1 - beta2 ** step) ** 0.5
+        step_size = lr / bias_correction1
+        for param, grad, exp_avg, exp_avg_sq, decayed, denom in self._slices:
+            if wd != 0:
+                grad = torch.add(grad, param, alpha=wd, out=decayed)
+            exp_avg.lerp_(grad, 1 - beta1)
+            exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+            torch.sqrt(exp_avg_sq, out=denom).div_(bias_correction2_sqrt).add_(eps)
+            param.addcdiv_(exp_avg, denom, value=-step_size)
+
+
 def _trained_names(net: nn.Module, params: Iterable[nn.Parameter] | None) -> set[tuple[int, str]]:
     """``params`` (or, as in :func:`fsbench.training.fit`, every parameter with ``requires_grad``) as
     ``(layer, kind)`` names of ``net``'s linear layers."""
@@ -196,7 +247,12 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     stack = StackedPolicy(nets, trained)
     x_all, y_all = torch.cat(xs), torch.cat(ys)  # (B * n, d): task i owns rows [i * n, (i + 1) * n)
     device = x_all.device
-    opt, sched = optimizer(stack.parameters(), config)  # fit's Adam and schedule, over the flat buffer
+    opt: torch.optim.Optimizer
+    if config.fused_adam:  # torch's fused kernel over slices of the flat buffer
+        opt, sched = optimizer(stack.parameters(), config)
+    else:  # fit's Adam (torch's default) as one in-place step over the flat buffer, fit's schedule
+        opt = FlatAdam(stack.flat, stack.flat_grad, lr=config.lr, weight_decay=config.weight_decay)
+        sched = lr_schedule(opt, config)
     gens = [torch.Generator(device="cpu").manual_seed(derive_seed("fit", s)) for s in seeds]
     offsets = (torch.arange(b, device=device) * n).unsqueeze(1)
     bs = config.batch_size
@@ -358,9 +414,9 @@ def predict_many(methods: Sequence[Any], obs: Sequence[np.ndarray]) -> list[np.n
 def adapt_batch_bytes(obs_dim: int, act_dim: int, samples: int, tasks: int, batch_size: int = 256,
                       hidden: Sequence[int] = (256, 256)) -> int:
     """Rough peak memory of :func:`fit_batch` for ``tasks`` supports of ``samples`` samples each (float32):
-    the data twice (as given and permuted), four copies of the parameters (values, gradients, Adam's two
-    moments) and the workspace of two minibatch sizes. For sizing batches within a memory budget."""
+    the data twice (as given and permuted), six copies of the parameters (values, gradients, Adam's two
+    moments and its two buffers, :class:`FlatAdam`) and the workspace of two minibatch sizes. For sizing batches within a memory budget."""
     dims = [obs_dim, *hidden, act_dim]
     params = sum(dims[i] * dims[i + 1] + dims[i + 1] for i in range(len(dims) - 1))
-    per_task = 2 * samples * (obs_dim + act_dim) + 4 * params + 2 * batch_size * 3 * sum(dims[1:])
+    per_task = 2 * samples * (obs_dim + act_dim) + 6 * params + 2 * batch_size * 3 * sum(dims[1:])
     return 4 * tasks * per_task

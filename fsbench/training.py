@@ -80,7 +80,13 @@ def optimizer(params: list[torch.Tensor], config: BCConfig) -> tuple[torch.optim
     """``config``'s Adam (L2 weight decay added to the gradient) over ``params`` and its per-epoch lr
     schedule: the one place both :func:`fit` and :func:`fsbench.batched.fit_batch` build them."""
     opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=config.fused_adam or None)
-    return opt, torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
+    return opt, lr_schedule(opt, config)
+
+
+def lr_schedule(opt: torch.optim.Optimizer, config: BCConfig) -> torch.optim.lr_scheduler.MultiStepLR:
+    """``config``'s per-epoch lr schedule on ``opt`` (:func:`optimizer`'s, also for
+    :class:`fsbench.batched.FlatAdam`)."""
+    return torch.optim.lr_scheduler.MultiStepLR(opt, milestones=config.milestone_epochs(), gamma=config.gamma)
 
 
 def step_schedule(sched: torch.optim.lr_scheduler.LRScheduler) -> None:

@@ -21,10 +21,10 @@ import pytest
 import torch
 from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch
 
-from fsbench.batched import adapt_batch_bytes, adapt_many, batch_adaptable, fit_batch, predict_many
+from fsbench.batched import FlatAdam, adapt_batch_bytes, adapt_many, batch_adaptable, fit_batch, predict_many
 from fsbench.method import BatchAdaptable, PretrainContext, Support, TrainingTask, method_config
 from fsbench.policy import PolicyNetwork
-from fsbench.training import BCConfig, fit
+from fsbench.training import BCConfig, fit, lr_schedule
 from fsbench.trajectories import Trajectories
 
 OBS, ACT, STEPS = 11, 3, 1000
@@ -162,6 +162,35 @@ def test_default_adam_is_bitwise_whatever_the_stack_over_many_small_steps():
     fit_batch(stacked, [obs] * 3, [act] * 3, config, [3] * 3)
     for p, q in zip(alone.parameters(), stacked[0].parameters(), strict=True):
         assert torch.equal(p, q)
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-4])
+def test_flat_adam_is_torch_adam(weight_decay):
+    """FlatAdam over one flat buffer gives torch's default Adam's bits on the tensors it stands for,
+    through an lr schedule's drops (lr read from param_groups), with and without weight decay."""
+    g = torch.Generator().manual_seed(0)
+    shapes = [(256, 11), (256,), (256, 256), (256,), (3, 256), (3,)]
+    tensors = [torch.randn(s, generator=g) for s in shapes]
+    ref = [t.clone().requires_grad_() for t in tensors]
+    flat = torch.cat([t.reshape(-1) for t in tensors])
+    grad = torch.zeros_like(flat)
+    config = BCConfig(epochs=6, lr=3e-3, weight_decay=weight_decay, milestones=(0.5, 0.75))
+    opt_ref = torch.optim.Adam(ref, lr=config.lr, weight_decay=weight_decay)
+    opt = FlatAdam(flat, grad, lr=config.lr, weight_decay=weight_decay)
+    sched_ref, sched = lr_schedule(opt_ref, config), lr_schedule(opt, config)
+    for epoch in range(config.epochs):
+        for _ in range(5):
+            grads = [torch.randn(t.shape, generator=g) * 1e-2 for t in tensors]
+            for r, gr in zip(ref, grads, strict=True):
+                r.grad = gr.clone()
+            grad.copy_(torch.cat([gr.reshape(-1) for gr in grads]))
+            opt_ref.step()
+            opt.step()
+        sched_ref.step()
+        sched.step()
+        assert opt.param_groups[0]["lr"] == opt_ref.param_groups[0]["lr"]
+    assert opt.param_groups[0]["lr"] < config.lr  # the schedule dropped it
+    assert torch.equal(flat, torch.cat([r.detach().reshape(-1) for r in ref]))
 
 
 @pytest.mark.parametrize("cap", [None, 5000, 450, 256])
