@@ -1,5 +1,6 @@
 """The maintainers' tools: ``tools/grid_pieces.py`` (what the committed grid pieces hold against the
-split's grid) and ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end)."""
+split's grid), ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end) and
+``tools/gait.py`` (HalfCheetah's back-running gait in pools and 0-shot policies)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
@@ -109,3 +111,22 @@ def test_missing_pieces_become_commands_whole_envs_or_their_missing_folds_maml_i
     assert "--variants" not in runs[3] and "--timeout" not in runs[3]
     assert f"--folds joint,length --curves {pieces}/curves/Hopper-maml-joint-length.json" in "\n".join(lines)
     assert sum(line.startswith("fsbench merge") for line in lines) == 4
+
+
+def test_cache_entries_walk_the_grids_pretrainings_and_report_missing_ones(curves_tool, tmp_path, monkeypatch, capsys):
+    """The lookup both tools share: one entry per (env, fold, seed) of a fold method, None without a cache."""
+    monkeypatch.setenv("FSBENCH_HOME", str(tmp_path))
+    entries = curves_tool.cache_entries("multitask", "mini", 2, {}, envs={"HalfCheetah"})
+    assert sorted((j.fold, j.seed) for j, _ in entries) == [(f, s) for f in ("joint", "length", "mass") for s in (0, 1)]
+    assert all(path is None for _, path in entries)
+    assert all(set(j.variants).isdisjoint(j.train_variants) for j, _ in entries)
+    assert capsys.readouterr().out.count("missing: multitask HalfCheetah") == 6
+
+
+def test_on_back_counts_steps_whose_root_pitch_is_past_a_right_angle():
+    gait = _load("gait")
+    obs = np.zeros((2, 4, 17))
+    obs[0, :, 1] = [0.0, 1.6, -1.6, 3.0]  # 3 of 4 past pi/2, either way round
+    obs[1, :, 1] = [1.5, -1.5, 0.1, 0.2]
+    assert gait.on_back(obs) == 3 / 8
+    assert gait.on_back(obs[0]) == 0.75

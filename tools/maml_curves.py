@@ -35,14 +35,15 @@ import numpy as np
 from fsbench import pretrain_cache
 from fsbench.cells import units_of
 from fsbench.paths import data_home
-from fsbench.runner import RunConfig, describe_method, plan
+from fsbench.runner import PretrainJob, RunConfig, describe_method, plan
 from fsbench.store import Store
 from fsbench.suite import get_suite
 
 
-def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu",
-           envs: set[str] | None = None, folds: set[str] | None = None) -> list[dict]:
-    """The curve of every MAML pretraining of a ``seeds``-seed grid over the suite, from the cache.
+def cache_entries(method: str, suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu",
+                  envs: set[str] | None = None, folds: set[str] | None = None) -> list[tuple[PretrainJob, Path | None]]:
+    """Every pretraining ``method`` does in a ``seeds``-seed grid over the suite (optionally only some envs /
+    folds), with its entry in the data home's pretrained cache (None where there is no usable one).
 
     A cache entry's name hashes the data of its job (:attr:`fsbench.runner.RunPlan.job_data`); stores
     written before that hashed the data of the whole run, so a grid run in one piece and one run per
@@ -50,27 +51,39 @@ def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str =
     """
     suite = get_suite(suite_name)
     store = Store(suite)
-    desc = describe_method("maml", overrides, None)
+    desc = describe_method(method, overrides, None)
     if desc.error:
         raise SystemExit(desc.error)
-    methods = {"maml": (True, desc.config_hash)}
-    root = data_home() / "pretrained" / suite.name / "maml"
+    methods = {method: (True, desc.config_hash)}
+    root = data_home() / "pretrained" / suite.name / method
 
     def run_hash(envs: tuple[str, ...] | None) -> str:  # the older whole-run names
-        config = RunConfig(methods=("maml",), suite=suite_name, seeds=seeds, envs=envs)
+        config = RunConfig(methods=(method,), suite=suite_name, seeds=seeds, envs=envs)
         return store.dataset_hash(units_of(suite, plan(suite, config, methods)))
 
     whole = run_hash(None)
     older = {env: [whole, run_hash((env,))] for env in suite.envs}  # the suite in one run, or this env alone
-    out = []
-    for job in plan(suite, RunConfig(methods=("maml",), suite=suite_name, seeds=seeds), methods):
+    out: list[tuple[PretrainJob, Path | None]] = []
+    for job in plan(suite, RunConfig(methods=(method,), suite=suite_name, seeds=seeds), methods):
         if (envs and job.env not in envs) or (folds and job.fold not in folds):
             continue
         hashes = [store.dataset_hash(units_of(suite, [job])), *older[job.env]]
         paths = [root / f"{job.cache_name(h, device)}.pkl" for h in hashes]
-        path = next((p for p in paths if pretrain_cache.usable(p, name="maml", config_hash=desc.config_hash)), None)
+        found = next((p for p in paths if pretrain_cache.usable(p, name=method, config_hash=desc.config_hash)), None)
+        if found is None:
+            print(f"missing: {method} {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
+        out.append((job, found))
+    return out
+
+
+def curves(suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu",
+           envs: set[str] | None = None, folds: set[str] | None = None) -> list[dict]:
+    """The curve of every MAML pretraining of a ``seeds``-seed grid over the suite, from the cache
+    (:func:`cache_entries`)."""
+    desc = describe_method("maml", overrides, None)
+    out = []
+    for job, path in cache_entries("maml", suite_name, seeds, overrides, device, envs, folds):
         if path is None:
-            print(f"missing: {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
             continue
         curve = pretrain_cache.load(path, name="maml", config_hash=desc.config_hash).meta_curve
         out.append({"env": job.env, "fold": job.fold, "seed": job.seed, "train_variants": list(job.train_variants),
