@@ -153,7 +153,8 @@ class FlatAdam(torch.optim.Optimizer):
     scalars (bias corrections from a float step count, as torch computes them) -- into two preallocated
     buffers, once over all tasks' parameters. Elementwise, so the bits are torch's Adam's on each task's
     tensors (``tests/test_batched_adaptation.py::test_flat_adam_is_torch_adam``). The lr is read from
-    ``param_groups`` every step, so torch's lr schedulers drive it as they drive ``Adam``.
+    ``param_groups`` every step, so torch's lr schedulers drive it as they drive ``Adam``. The moments
+    live in the object, not in ``state``, so ``state_dict`` does not checkpoint them (a fit is never resumed).
     """
 
     def __init__(self, flat: torch.Tensor, grad: torch.Tensor, lr: float, weight_decay: float = 0.0,
