@@ -18,7 +18,10 @@ each task, so state left over by one task cannot reach the next. Methods are fou
 
 from __future__ import annotations
 
+import json
 import math
+import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +43,33 @@ class TrainingTask:
     trajectories: Trajectories
 
 
+PROGRESS_FILE = "progress.json"
+"""The file in a pretraining's ``cache_dir`` that :meth:`PretrainContext.report_progress` writes."""
+
+
+def write_progress(cache_dir: Path, done: int, total: int | None, note: str = "") -> None:
+    """Write ``cache_dir / PROGRESS_FILE`` atomically (plain JSON); errors are swallowed (progress is advisory)."""
+    try:
+        tmp = cache_dir / f".{PROGRESS_FILE}.{os.getpid()}"
+        tmp.write_text(json.dumps({"done": int(done), "total": None if total is None else int(total), "note": str(note)[:80]}))
+        os.replace(tmp, cache_dir / PROGRESS_FILE)
+    except (OSError, TypeError, ValueError):
+        pass
+
+
+def read_progress(cache_dir: Path) -> tuple[int, int | None, str] | None:
+    """The last :meth:`PretrainContext.report_progress` of a pretraining as ``(done, total, note)``, or None
+    when there is none or it is not a well-formed report (it is read as JSON, never executed)."""
+    try:
+        data = json.loads((Path(cache_dir) / PROGRESS_FILE).read_text())
+        done, total, note = data["done"], data["total"], data["note"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(done, int) or not (total is None or isinstance(total, int)) or not isinstance(note, str):
+        return None
+    return done, total, note
+
+
 @dataclass(frozen=True)
 class PretrainContext:
     """Everything a method may use before it sees any support (see the module docstring)."""
@@ -59,6 +89,7 @@ class PretrainContext:
     action_space: gym.spaces.Box
     _base_policy: Callable[[], Any] = field(repr=False)
     _training_tasks: Callable[[], list[TrainingTask]] = field(repr=False)
+    _progress_written: list[float] = field(default_factory=list, repr=False, compare=False)
 
     def make_env(self, **kwargs: Any) -> gym.Env:
         """A new instance of the base env."""
@@ -71,6 +102,21 @@ class PretrainContext:
     def training_tasks(self) -> list[TrainingTask]:
         """The training-fold variants' trajectories (all variants of the env outside ``fold``)."""
         return self._training_tasks()
+
+    def report_progress(self, done: int, total: int | None = None, note: str = "") -> None:
+        """Say how far pretraining got (``done`` of ``total`` units of the method's choosing, e.g. meta-steps,
+        and a short ``note``): ``fsbench run`` shows the running pretrainings' latest report beside its
+        pretraining bar, so a long pretraining is visibly alive. Optional and cheap: it writes a small
+        JSON file (:data:`PROGRESS_FILE`) into ``cache_dir`` at most once a second (always when ``done ==
+        total``); a report that cannot be written is dropped, never raised."""
+        if self.cache_dir is None:  # a context built by hand, outside the runner
+            return
+        now = time.monotonic()
+        last = self._progress_written
+        if last and now - last[0] < 1.0 and done != total:
+            return
+        last[:] = [now]
+        write_progress(self.cache_dir, done, total, note)
 
 
 @dataclass(frozen=True)

@@ -830,14 +830,44 @@ def _pretrain(config: RunConfig, p: RunPlan, state: _RunState, jobs: list[Pretra
     to_pretrain = [j for j in pending if not pretrain_cache.usable(Path(cache_of[j]), name=j.method, config_hash=j.config_hash)]
     if not to_pretrain:
         return cache_of, {}
+    from fsbench.method import PROGRESS_FILE
+
     bar = _bar(progress, len(to_pretrain), "pretraining")
+    dirs = [Path(cache_of[j]).with_suffix(".d") for j in to_pretrain]
+    for d in dirs:  # a report left by an earlier, interrupted run is not this run's progress
+        (d / PROGRESS_FILE).unlink(missing_ok=True)
+
+    def poll(finished: set[int]) -> None:
+        _update(bar, len(finished))
+        bar.set_postfix_str(pretrain_progress(to_pretrain, dirs, finished), refresh=False)
+
     _, failed = _execute(config, p, state, cache_root, cache_of, pretrain_task,
                          [(j, p.suite.name, config.store_root, config.method_config.get(j.method, {}), config.device,
                            cache_of[j]) for j in to_pretrain],
-                         (lambda fin: _update(bar, len(fin))) if bar else None)
+                         poll if bar else None)
     if bar:
         bar.close()
     return cache_of, {to_pretrain[i]: e for i, e in failed.items()}
+
+
+def pretrain_progress(jobs: Sequence[PretrainJob], dirs: Sequence[Path], finished: set[int], limit: int = 2) -> str:
+    """The latest :meth:`fsbench.method.PretrainContext.report_progress` of up to ``limit`` unfinished
+    pretrainings (``jobs[i]`` writing into ``dirs[i]``), e.g. ``Hopper/friction s0 3200/8000 val 0.0243``:
+    what ``fsbench run`` shows beside its pretraining bar. Jobs that reported nothing (not started, or a
+    method that does not report; a Ray worker on another machine) are left out."""
+    from fsbench.method import read_progress
+
+    parts = []
+    for i, (job, d) in enumerate(zip(jobs, dirs, strict=True)):
+        if i in finished or len(parts) >= limit:
+            continue
+        report = read_progress(d)
+        if report is None:
+            continue
+        done, total, note = report
+        where = f"{job.env}/{job.fold}" if job.fold else job.env
+        parts.append(" ".join(x for x in (f"{where} s{job.seed}", f"{done}/{total}" if total else str(done), note) if x))
+    return "; ".join(parts)
 
 
 def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[PretrainJob, list[CellKey]],
@@ -935,6 +965,7 @@ __all__ = [
     "plan_run",
     "pretrain_context",
     "pretrain_method",
+    "pretrain_progress",
     "pretrain_task",
     "run",
     "run_record",

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 import fsbench  # noqa: F401  (registers the fsbench/* envs)
-from fsbench.method import PretrainContext, TrainingTask, method_config
+from fsbench.method import PretrainContext, TrainingTask, method_config, read_progress
 from fsbench.policy import PolicyNetwork
 from fsbench.trajectories import Trajectories
 
@@ -104,6 +104,14 @@ def test_meta_training_stops_at_a_plateau_and_keeps_the_best_parameters():
     val = learning.samplers[1]
     again = val.loss(learning.net, "inner", learning.config.inner_lr, 1)
     np.testing.assert_allclose(again, c.val_losses[c.val_steps.index(best)], rtol=1e-5)
+
+
+def test_meta_training_reports_its_progress_to_the_runner(tmp_path):
+    """Each validation is reported through the context (what ``fsbench run`` shows beside its bar)."""
+    ctx = dataclasses.replace(make_ctx(), cache_dir=tmp_path)
+    small(meta_lr=3e-3, meta_iterations=40, meta_patience=40).pretrain(ctx)
+    done, total, note = read_progress(tmp_path)
+    assert (done, total) == (40, 40) and note.startswith("val ") and "best" in note
 
 
 # --- what meta-training and meta-validation read ---------------------------------------------------

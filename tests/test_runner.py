@@ -570,3 +570,31 @@ def test_missing_data_names_the_build_command(empty_home: Path, capsys: pytest.C
     code, _, err = cli(capsys, "run", "--method", "finetune", "--suite", "tiny", "--results", str(results))
     assert code == 2 and "`fsbench data build --suite tiny`" in err
     assert not results.exists()  # nothing recorded for a run that could not start
+
+
+def test_pretraining_progress_reports_are_shown_throttled_and_read_as_json_only(tmp_path: Path) -> None:
+    """What ``fsbench run`` prints beside its pretraining bar: the latest report of each unfinished job
+    that wrote one; reports are throttled to one a second (the last always lands) and a malformed file
+    is ignored, never executed or raised."""
+    from fsbench.method import PROGRESS_FILE, PretrainContext, read_progress, write_progress
+    from fsbench.runner import PretrainJob, pretrain_progress
+
+    dirs = [tmp_path / name for name in ("a", "b", "c")]
+    for d in dirs:
+        d.mkdir()
+    ctx = PretrainContext(suite="mini", env="Hopper", base_env_id="x", fold="mass", seed=0, device="cpu",
+                          cache_dir=dirs[0], observation_space=None, action_space=None,  # type: ignore[arg-type]
+                          _base_policy=lambda: None, _training_tasks=list)
+    ctx.report_progress(100, 8000, "val 0.0500")
+    ctx.report_progress(200, 8000, "val 0.0400")  # within the second: dropped
+    assert read_progress(dirs[0]) == (100, 8000, "val 0.0500")
+    ctx.report_progress(8000, 8000, "val 0.0200")  # the last one always lands
+    assert read_progress(dirs[0]) == (8000, 8000, "val 0.0200")
+    (dirs[1] / PROGRESS_FILE).write_text('{"done": "__import__(\'os\')", "total": 1, "note": ""}')
+    assert read_progress(dirs[1]) is None and read_progress(dirs[2]) is None
+    jobs = [PretrainJob(method="maml", env="Hopper", fold=f, seed=s, config_hash="h", variants=(), train_variants=())
+            for f, s in (("mass", 0), ("joint", 1), ("length", 2))]
+    assert pretrain_progress(jobs, dirs, finished=set()) == "Hopper/mass s0 8000/8000 val 0.0200"
+    assert pretrain_progress(jobs, dirs, finished={0}) == ""
+    write_progress(dirs[2], 7, None, "epoch")
+    assert pretrain_progress(jobs, dirs, finished=set()) == "Hopper/mass s0 8000/8000 val 0.0200; Hopper/length s2 7 epoch"

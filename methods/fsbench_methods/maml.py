@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -601,7 +601,8 @@ class MAML(PolicyMethod):
             validation = Validation(val_sampler, cfg.meta_val_shots, cfg.meta_val_tasks, cfg.meta_val_samples,
                                     derive_seed("maml", "validation tasks", ctx.seed))
         self.samplers = (sampler, validation)  # what meta-training drew from (for inspection; not state)
-        self.net, self.meta_curve = meta_train(net, sampler, validation, cfg, rng("maml", "tasks", ctx.seed))
+        self.net, self.meta_curve = meta_train(net, sampler, validation, cfg, rng("maml", "tasks", ctx.seed),
+                                               ctx.report_progress)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {**super().state_dict(), **self.meta_curve.to_tensors()}
@@ -612,12 +613,14 @@ class MAML(PolicyMethod):
 
 
 def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation | None, cfg: MAML.Config,
-               generator: np.random.Generator) -> tuple[PolicyNetwork, MetaCurve]:
+               generator: np.random.Generator,
+               progress: Callable[[int, int, str], None] | None = None) -> tuple[PolicyNetwork, MetaCurve]:
     """First-order MAML on ``net`` until the validation loss plateaus (or ``cfg.meta_iterations`` steps).
 
     Validates at step 0 and every ``cfg.meta_eval_interval`` steps (and after the last); returns the
     network with the best validated parameters and the curve. Without ``validation`` it runs all
-    ``cfg.meta_iterations`` steps and keeps the last parameters.
+    ``cfg.meta_iterations`` steps and keeps the last parameters. ``progress(step, cap, note)`` is called
+    after each validation (:meth:`fsbench.method.PretrainContext.report_progress`).
     """
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.meta_lr)
     curve = MetaCurve(val_shots=list(validation.shots) if validation else [])
@@ -633,6 +636,8 @@ def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation 
         curve.val_losses.append([float(x) for x in per_k])
         if plateau.update(step, float(per_k.mean())):
             best = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        if progress is not None:
+            progress(step, cfg.meta_iterations, f"val {float(per_k.mean()):.4f} (best {plateau.best:.4f} @ {plateau.best_step})")
 
     net.train()
     step = 0
