@@ -26,7 +26,7 @@ from fsbench.training import BCConfig, FitResult, lr_schedule, optimizer, step_s
 ADAM_CHUNK = 1 << 16
 """Elements per optimiser tensor when :func:`fit_batch` runs torch's fused Adam
 (:attr:`fsbench.training.BCConfig.fused_adam`) over the flat parameter buffer; the default Adam is
-:class:`FlatAdam`, one in-place step over the whole buffer."""
+:class:`FlatAdam`, in place over :data:`FLAT_ADAM_CHUNK`-element slices."""
 
 PREDICT_ROWS = 1 << 20
 """Rows (tasks x observations) per stacked forward in :func:`predict_stacked` (bounds its memory:

@@ -89,7 +89,8 @@ class PretrainContext:
     action_space: gym.spaces.Box
     _base_policy: Callable[[], Any] = field(repr=False)
     _training_tasks: Callable[[], list[TrainingTask]] = field(repr=False)
-    _progress_written: list[float] = field(default_factory=list, repr=False, compare=False)
+    _progress_written: list[float] = field(default_factory=lambda: [-math.inf], repr=False, compare=False)
+    """When the last progress report was written (a one-element cell: the context is frozen)."""
 
     def make_env(self, **kwargs: Any) -> gym.Env:
         """A new instance of the base env."""
@@ -112,10 +113,9 @@ class PretrainContext:
         if self.cache_dir is None:  # a context built by hand, outside the runner
             return
         now = time.monotonic()
-        last = self._progress_written
-        if last and now - last[0] < 1.0 and done != total:
+        if now - self._progress_written[0] < 1.0 and done != total:
             return
-        last[:] = [now]
+        self._progress_written[0] = now
         write_progress(self.cache_dir, done, total, note)
 
 
