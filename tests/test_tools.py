@@ -130,3 +130,19 @@ def test_on_back_counts_steps_whose_root_pitch_is_past_a_right_angle():
     obs[1, :, 1] = [1.5, -1.5, 0.1, 0.2]
     assert gait.on_back(obs) == 3 / 8
     assert gait.on_back(obs[0]) == 0.75
+
+
+def test_walls_count_side_by_side_runs_once_and_sum_pieces_run_one_after_another(tool, tmp_path):
+    def piece(name: str, runs: list[tuple[str, str]]) -> Path:
+        path = tmp_path / name
+        records = [{"run_id": f"{name}{i}", "started_at": f"2026-12-22T{a}+00:00",
+                    "finished_at": f"2026-12-22T{b}+00:00"} for i, (a, b) in enumerate(runs)]
+        unfinished = {"run_id": "killed", "started_at": "2026-12-22T09:00:00+00:00", "finished_at": None}
+        path.write_text(json.dumps({"cells": [_cell(0)], "provenance": {"runs": records + records[:1] + [unfinished]}}))
+        return path
+    a = piece("a.json", [("10:00:00", "10:30:00"), ("10:10:00", "10:20:00"), ("10:25:00", "10:40:00")])
+    b = piece("b.json", [("11:00:00", "11:05:00")])
+    assert tool.covered_seconds(tool.run_spans(json.loads(a.read_text()))) == 40 * 60
+    lines = tool.walls([a, b])
+    assert lines[0].split()[-2:] == ["2400", "s"] and lines[1].split()[-2:] == ["300", "s"]
+    assert lines[-1].endswith("2700 s = 0.75 h wall")

@@ -8,6 +8,8 @@ variants each method still lacks, so the next piece to run is plain::
     python tools/grid_pieces.py                   # leaderboards/mini/pieces/*.json against mini
     python tools/grid_pieces.py --pieces DIR --methods finetune,maml
     python tools/grid_pieces.py --commands        # also print the commands of the missing pieces
+    python tools/grid_pieces.py --walls           # and each piece's wall time, summed over the grid
+    python tools/grid_pieces.py --walls leaderboards/mini/cells.json   # the same for any cells.json
 
 Exit status 0 when every cell is in, none is an error and each method's cells share one config hash
 (pieces run with different ``--method-config`` are not one grid); 1 otherwise. Reads JSON only.
@@ -19,6 +21,7 @@ import argparse
 import json
 import sys
 from collections import defaultdict
+from datetime import datetime
 from pathlib import Path
 
 METHODS = ("finetune", "headft", "scratch", "mean", "multitask", "maml")
@@ -69,13 +72,57 @@ def piece_commands(missing: dict[tuple[str, str], set[str]], fold_of: dict[tuple
     return lines
 
 
+def run_spans(cells_json: dict) -> list[tuple[datetime, datetime]]:
+    """The (start, end) of every run a ``cells.json`` records (its provenance's run records, each once):
+    a run starts before its rollouts and pretrainings and ends after its last cell, so a span is the
+    wall time ``fsbench run`` took, less its import and start-up (a few seconds)."""
+    runs = {r["run_id"]: r for r in cells_json.get("provenance", {}).get("runs", [])}
+    return sorted((datetime.fromisoformat(r["started_at"]), datetime.fromisoformat(r["finished_at"]))
+                  for r in runs.values() if r.get("started_at") and r.get("finished_at"))
+
+
+def covered_seconds(spans: list[tuple[datetime, datetime]]) -> float:
+    """Seconds during which at least one of ``spans`` ran: runs side by side count once, so the sum over
+    pieces run one after another is the grid's wall time, and one store of concurrent runs is not
+    counted twice."""
+    total, end = 0.0, None
+    for a, b in sorted(spans):
+        if end is not None and a < end:
+            a = end
+        if b > a:
+            total += (b - a).total_seconds()
+        end = b if end is None else max(end, b)
+    return total
+
+
+def walls(paths: list[Path]) -> list[str]:
+    """A line per ``cells.json`` (its cells, runs and wall time from its run records) and the total: the
+    grid's wall time as the README reports it (``fsbench run`` only; merges and commits between pieces
+    are not counted). A file whose runs lack end stamps counts only the runs that have them."""
+    lines, every = [], []
+    for path in paths:
+        data = json.loads(path.read_text())
+        spans = run_spans(data)
+        every.extend(spans)
+        lines.append(f"{path.name:44s} {len(data['cells']):4d} cells {len(spans):2d} runs "
+                     f"{covered_seconds(spans):8.0f} s")
+    total = covered_seconds(every)
+    lines.append(f"{'all':44s} {'':16s}{len(every):2d} runs {total:8.0f} s = {total / 3600:.2f} h wall")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pieces", type=Path, default=Path("leaderboards/mini/pieces"))
     parser.add_argument("--split", type=Path, default=Path("fsbench/splits/mini.json"))
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--commands", action="store_true", help="print the commands of the missing pieces")
+    parser.add_argument("--walls", nargs="*", type=Path, metavar="CELLS_JSON",
+                        help="print each piece's wall time and the total (of these files; default the pieces)")
     args = parser.parse_args(argv)
+    if args.walls is not None:
+        print("\n".join(walls(args.walls or sorted(args.pieces.glob("*.json")))))
+        return 0
     split = json.loads(args.split.read_text())
     methods = [m for m in args.methods.split(",") if m]
     want = expected_cells(split, methods)
