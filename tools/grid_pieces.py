@@ -98,7 +98,8 @@ def covered_seconds(spans: list[tuple[datetime, datetime]]) -> float:
 def walls(paths: list[Path]) -> list[str]:
     """A line per ``cells.json`` (its cells, runs and wall time from its run records) and the total: the
     grid's wall time as the README reports it (``fsbench run`` only; merges and commits between pieces
-    are not counted). A file whose runs lack end stamps counts only the runs that have them."""
+    are not counted). A run killed before it stamped its end (a session's end, Ctrl-C) is not counted, though
+    the run that resumed it reused its cached work: then the total is a lower bound."""
     lines, every = [], []
     for path in paths:
         data = json.loads(path.read_text())
