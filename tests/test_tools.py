@@ -146,3 +146,43 @@ def test_walls_count_side_by_side_runs_once_and_sum_pieces_run_one_after_another
     lines = tool.walls([a, b])
     assert lines[0].split()[-2:] == ["2400", "s"] and lines[1].split()[-2:] == ["300", "s"]
     assert lines[-1].endswith("2700 s = 0.75 h wall")
+
+
+def test_carried_pretrainings_come_back_checked_and_never_as_pickles(tmp_path):
+    """tools/grid_cache.py: a piece's finished entries go into the repository and back into a data home,
+    verified there; a pickle, a flipped bit or another config's entry is refused and not kept."""
+    import pickle
+
+    from fsbench_methods import Scratch
+
+    from fsbench import pretrain_cache
+    from fsbench.runner import describe_method
+    from fsbench.testing import make_check_data
+
+    carry = _load("grid_cache")
+    method = Scratch(Scratch.Config())
+    method.pretrain(make_check_data().ctx)
+    ours = describe_method("scratch", {}, None).config_hash
+    home = tmp_path / "old-home"
+    home.mkdir()
+    for key, chash in (("a1", ours), ("b2", "b" * 16)):
+        pretrain_cache.save(home / f"{key}.pkl", method, name="scratch", config_hash=chash, device="cpu", overrides={})
+    pretrain_cache.save(home / "p3.pkl", method, name="scratch", config_hash=ours, device="cpu")  # pickled
+    assert carry.carry_out([home / "a1.pkl", home / "b2.pkl", home / "p3.pkl"], tmp_path / "repo") == ["a1", "b2"]
+    assert not (tmp_path / "repo" / "p3.pkl").exists()
+    (tmp_path / "repo" / "x4.pkl").write_bytes(pickle.dumps(1))  # smuggled in: a pickle with a matching sidecar
+    (tmp_path / "repo" / "x4.json").write_text(json.dumps({**json.loads((home / "a1.json").read_text()),
+                                                            "kind": "pickle", "payload": "x4.pkl"}))
+    new = tmp_path / "new-home"
+    restored, refused = carry.carry_in(tmp_path / "repo", new, method="scratch", config_hash=ours)
+    assert restored == ["a1"] and len(refused) == 2
+    assert "b2.json: config bbbbbbbbbbbbbbbb" in refused[0] and "x4.json: not a safetensors entry" in refused[1]
+    assert sorted(p.name for p in new.iterdir()) == ["a1.json", "a1.safetensors"]
+    assert pretrain_cache.load(new / "a1.pkl", name="scratch", config_hash=ours) is not None
+    (new / "a1.safetensors").unlink()
+    payload = tmp_path / "repo" / "a1.safetensors"
+    whole = payload.read_bytes()
+    payload.write_bytes(whole[:-1] + bytes([whole[-1] ^ 1]))  # damaged in the repository
+    restored, refused = carry.carry_in(tmp_path / "repo", new, method="scratch", config_hash=ours)
+    assert restored == [] and any("sha256" in line for line in refused)
+    assert not (new / "a1.safetensors").exists() and not (new / "a1.json").exists()
