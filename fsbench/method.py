@@ -21,6 +21,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -91,6 +92,11 @@ class PretrainContext:
     _training_tasks: Callable[[], list[TrainingTask]] = field(repr=False)
     _progress_written: list[float] = field(default_factory=lambda: [-math.inf], repr=False, compare=False)
     """When the last progress report was written (a one-element cell: the context is frozen)."""
+    checkpoint_dir: Path | None = None
+    """Where :meth:`save_checkpoint` keeps this pretraining's checkpoint: set by the runner to the job's own
+    directory (named after the method, its config hash, the data and the seed, like the pretrained
+    cache entry), so a checkpoint is only ever resumed by the same pretraining. None (contexts built by
+    hand, :func:`fsbench.testing.make_check_data`): checkpoints are neither written nor read."""
 
     def make_env(self, **kwargs: Any) -> gym.Env:
         """A new instance of the base env."""
@@ -117,6 +123,31 @@ class PretrainContext:
             return
         self._progress_written[0] = now
         write_progress(self.cache_dir, done, total, note)
+
+    def save_checkpoint(self, tensors: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
+        """Keep how far pretraining got, so that a run cut short resumes here (:mod:`fsbench.checkpoint`):
+        named ``torch`` tensors (parameters, optimiser moments) and a JSON-serialisable ``meta`` (step,
+        RNG states, curves; Python floats round-trip exactly). Each call replaces the last checkpoint
+        atomically; the runner removes it once the pretrained state is cached. A checkpoint that cannot be
+        written is reported on stderr and skipped (it only costs time if the run is then interrupted).
+        A no-op without :attr:`checkpoint_dir`."""
+        if self.checkpoint_dir is None:
+            return
+        from fsbench import checkpoint
+
+        try:
+            checkpoint.save(self.checkpoint_dir, tensors, meta)
+        except OSError as exc:
+            print(f"warning: pretraining checkpoint not written: {exc}", file=sys.stderr)
+
+    def load_checkpoint(self) -> tuple[dict[str, Any], dict[str, Any]] | None:
+        """The last :meth:`save_checkpoint` of this pretraining (same method, config, data and seed) as
+        ``(tensors, meta)``, or None to start from scratch (none, or one that failed its checksum: that
+        one is reported and removed; always None without :attr:`checkpoint_dir`). Read without
+        unpickling. Call it once, before training."""
+        from fsbench import checkpoint
+
+        return checkpoint.load(self.checkpoint_dir)
 
 
 @dataclass(frozen=True)

@@ -62,7 +62,7 @@ from typing import Any
 
 import numpy as np
 
-from fsbench import __version__, pretrain_cache
+from fsbench import __version__, checkpoint, pretrain_cache
 from fsbench.backends import Interrupted
 from fsbench.cells import (
     DEFAULT_BATCH_BYTES,
@@ -205,12 +205,15 @@ def fold_of(suite: Suite, variant_key: str) -> str:
 # ------------------------------------------------------------------------------------------ worker side
 
 
-def pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Path) -> Any:
+def pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Path,
+                     checkpoints: bool = False) -> Any:
     """The :class:`fsbench.method.PretrainContext` the runner hands ``method.pretrain`` for ``job``: the
     env's spaces, the base policy and the training-fold variants' trajectories (loaded lazily, on
     request). Public so a method's author can pretrain exactly as the runner does outside a run (e.g. a
     validation sweep on a training fold: ``benchmarks/bench_maml.py sweep``); build ``job`` with
-    :func:`plan` or by hand from :func:`fsbench.tasks.folds`.
+    :func:`plan` or by hand from :func:`fsbench.tasks.folds`. ``checkpoints``: let the method keep a
+    resumable checkpoint in ``cache_dir`` (:attr:`~fsbench.method.PretrainContext.checkpoint_dir`); only
+    where ``cache_dir`` belongs to this job alone, as the runner's per-entry directory does.
     """
     import gymnasium as gym
 
@@ -237,7 +240,7 @@ def pretrain_context(store: Store, job: PretrainJob, device: str, cache_dir: Pat
     return PretrainContext(
         suite=suite.name, env=job.env, base_env_id=base_gym_id(job.env), fold=job.fold, seed=job.seed,
         device=device, cache_dir=cache_dir, observation_space=obs_space, action_space=act_space,  # type: ignore[arg-type]
-        _base_policy=base_policy, _training_tasks=training_tasks,
+        _base_policy=base_policy, _training_tasks=training_tasks, checkpoint_dir=cache_dir if checkpoints else None,
     )
 
 
@@ -271,17 +274,20 @@ def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, ove
         saved_overrides = None
     cache_dir = Path(cache_path).with_suffix(".d")
     cache_dir.mkdir(parents=True, exist_ok=True)
-    pretrain_method(method, job, store, device, cache_dir)
+    pretrain_method(method, job, store, device, cache_dir, checkpoints=True)
     pretrain_cache.save(Path(cache_path), method, name=job.method, config_hash=job.config_hash, device=device,
                         overrides=saved_overrides)
+    checkpoint.clear(cache_dir)  # the entry holds the finished state; a checkpoint is for interrupted runs only
     return cache_path
 
 
-def pretrain_method(method: Any, job: PretrainJob, store: Store, device: str, cache_dir: Path) -> Any:
+def pretrain_method(method: Any, job: PretrainJob, store: Store, device: str, cache_dir: Path,
+                    checkpoints: bool = False) -> Any:
     """Pretrain a method *instance* for ``job`` exactly as the runner does (the context it gets, the
-    data it may see); returns ``method``. :func:`pretrain_task` is this for a registered method name;
+    data it may see); returns ``method``. :func:`pretrain_task` is this for a registered method name
+    (with ``checkpoints``: its ``cache_dir`` is the job's own, so an interrupted pretraining resumes);
     the pytest plugin calls it for method classes that are not registered."""
-    ctx = pretrain_context(store, job, device, cache_dir)
+    ctx = pretrain_context(store, job, device, cache_dir, checkpoints)
     with plugin_code():
         method.pretrain(ctx)
     return method

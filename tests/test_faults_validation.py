@@ -405,3 +405,39 @@ def test_cache_entry_of_another_config_is_not_used(tmp_path: Path) -> None:
     assert not path.with_suffix(".safetensors").exists() and not path.with_suffix(".json").exists()
     with pytest.raises(pretrain_cache.CacheEntryError, match="no checksum file"):
         pretrain_cache.load(path, name="scratch", config_hash="a" * 16)
+
+
+def test_the_runner_resumes_an_interrupted_pretraining_and_clears_its_checkpoint(built_tiny: Any, tmp_path: Path) -> None:
+    """``pretrain_task`` hands the method a checkpoint directory of the job's own; a checkpoint left there
+    by an interrupted pretraining is resumed (here: one written at the cap, so nothing is left to train),
+    and once the entry is cached the checkpoint is gone."""
+    from fsbench import checkpoint
+    from fsbench.runner import RunConfig, plan, pretrain_context, pretrain_task, worker_torch_settings
+    from fsbench.store import Store
+    from fsbench.suite import get_suite
+
+    suite = get_suite("tiny")
+    overrides = {**SMALL["maml"], "meta_eval_interval": 1}
+    method, _, chash = registry.instantiate("maml", overrides)
+    job = plan(suite, RunConfig(methods=("maml",), suite="tiny", shots=(0, 1), seeds=1, variants=(VARIANT,)),
+               {"maml": (type(method), chash)})[0]
+    entry = tmp_path / "cache" / "entry.pkl"
+    assert pretrain_context(Store(suite, built_tiny.root), job, "cpu", tmp_path / "x").checkpoint_dir is None
+    threads = torch.get_num_threads()
+    try:
+        worker_torch_settings()
+        pretrain_task(job, "tiny", str(built_tiny.root), overrides, "cpu", str(entry))
+        assert not list(entry.with_suffix(".d").glob("checkpoint*"))  # saved every step, cleared at the end
+        whole = pretrain_cache.load(entry, name="maml", config_hash=chash)
+        tensors = {f"net.{k}": v for k, v in whole.net.state_dict().items()}
+        checkpoint.save(entry.with_suffix(".d"), tensors, {  # "interrupted" with every step done, other losses
+            "step": whole.meta_curve.steps, "generator": np.random.default_rng(0).bit_generator.state,
+            "has_best": False, "plateau": [1.0, 0, 0],
+            "train_losses": [9.0] * whole.meta_curve.steps, "val_steps": [], "val_losses": []})
+        pretrain_cache.remove(entry)
+        pretrain_task(job, "tiny", str(built_tiny.root), overrides, "cpu", str(entry))
+    finally:
+        torch.set_num_threads(threads)
+    resumed = pretrain_cache.load(entry, name="maml", config_hash=chash)
+    assert resumed.meta_curve.train_losses == [9.0] * whole.meta_curve.steps  # it went on from the checkpoint
+    assert not list(entry.with_suffix(".d").glob("checkpoint*"))

@@ -252,6 +252,45 @@ def test_pretraining_is_reproducible_for_a_seed():
     assert other.meta_curve.train_losses != a.meta_curve.train_losses
 
 
+def test_an_interrupted_meta_training_resumes_from_its_checkpoint_with_the_same_bits(tmp_path, monkeypatch, capsys):
+    """Cut at step 23 (after the checkpoint of step 20), rerun: it goes on from step 20 and ends exactly
+    as a run that was never cut (parameters, kept step, every curve point), without revalidating step 0."""
+    cfg = {"meta_lr": 3e-3, "meta_iterations": 40, "meta_patience": 40}
+    whole = small(**cfg)
+    whole.pretrain(make_ctx(seed=2))
+    ctx = dataclasses.replace(make_ctx(seed=2), cache_dir=tmp_path, checkpoint_dir=tmp_path)
+    real_step, calls = maml_module.meta_step, [0]
+
+    def cut(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == 23:
+            raise KeyboardInterrupt
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(maml_module, "meta_step", cut)
+    with pytest.raises(KeyboardInterrupt):
+        small(**cfg).pretrain(ctx)
+    assert ctx.load_checkpoint()[1]["step"] == 20
+    calls[0], validated = -10**9, []
+    real_loss = maml_module.Validation.loss
+    monkeypatch.setattr(maml_module.Validation, "loss", lambda self, *a, **k: validated.append(1) or real_loss(self, *a, **k))
+    resumed = small(**cfg)
+    resumed.pretrain(ctx)
+    assert calls[0] == -10**9 + 20 and len(validated) == 4  # steps 21-40 only; validations at 25, 30, 35, 40
+    assert resumed.meta_curve == whole.meta_curve
+    for x, y in zip(resumed.net.state_dict().values(), whole.net.state_dict().values(), strict=True):
+        assert torch.equal(x, y)
+    (tmp_path / "checkpoint.json").write_text("{}")  # a damaged checkpoint: ignored, removed, started over
+    fresh = small(**cfg)
+    fresh.pretrain(ctx)
+    assert fresh.meta_curve == whole.meta_curve
+    assert ctx.load_checkpoint()[1]["step"] == 35  # its own checkpoints replaced it (the runner clears the last)
+    ctx.save_checkpoint({"net.0.weight": torch.zeros(1)}, {"step": 5})  # intact, but not this pretraining's
+    again = small(**cfg)
+    again.pretrain(ctx)
+    assert again.meta_curve == whole.meta_curve and "does not fit this pretraining" in capsys.readouterr().err
+
+
 def test_config_accepts_one_shot_count_and_documents_every_field():
     from fsbench.registry import field_docs
 

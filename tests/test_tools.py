@@ -186,3 +186,24 @@ def test_carried_pretrainings_come_back_checked_and_never_as_pickles(tmp_path):
     restored, refused = carry.carry_in(tmp_path / "repo", new, method="scratch", config_hash=ours)
     assert restored == [] and any("sha256" in line for line in refused)
     assert not (new / "a1.safetensors").exists() and not (new / "a1.json").exists()
+
+
+def test_carried_checkpoints_are_checked_and_rewritten_not_copied_blind(tmp_path):
+    """An unfinished pretraining's checkpoint travels too; a damaged one is refused on the way back."""
+    import torch
+
+    from fsbench import checkpoint
+
+    carry = _load("grid_cache")
+    home = tmp_path / "home"
+    checkpoint.save(home / "k1.d", {"w": torch.arange(3.0)}, {"step": 300})
+    (home / "k2.d").mkdir()  # no checkpoint: nothing to carry
+    assert carry.carry_out_checkpoints([home / "k1.d", home / "k2.d"], tmp_path / "repo") == ["k1"]
+    new = tmp_path / "new"
+    assert carry.carry_in_checkpoints(tmp_path / "repo", new) == (["k1"], [])
+    tensors, meta = checkpoint.read(new / "k1.d")
+    assert meta == {"step": 300} and torch.equal(tensors["w"], torch.arange(3.0))
+    payload = next((tmp_path / "repo" / "k1.d").glob("checkpoint-*.safetensors"))
+    payload.write_bytes(payload.read_bytes()[:-1])
+    restored, refused = carry.carry_in_checkpoints(tmp_path / "repo", tmp_path / "other")
+    assert restored == [] and "truncated" in refused[0] and not (tmp_path / "other").exists()

@@ -2,10 +2,11 @@
 
 The pretrained-method cache lives in the data home, which a session's machine does not keep, and one
 Meta-Learning pretraining of the reference grid costs 14-45 CPU-minutes by machine, so a piece cut by
-a session's end would lose them all. This copies the finished entries of a piece into the repository
-(``leaderboards/mini/pieces/pretrained/<method>/``, deleted with the pieces when the grid is
-assembled) and back into the next session's data home, where ``fsbench run`` finds them and pretrains
-only the rest::
+a session's end would lose them all. This copies the finished entries of a piece, and the checkpoints of
+its unfinished pretrainings (:mod:`fsbench.checkpoint`: what a stopped ``fsbench run`` leaves in each
+job's directory), into the repository (``leaderboards/mini/pieces/pretrained/<method>/``, deleted with
+the pieces when the grid is assembled) and back into the next session's data home, where ``fsbench run``
+uses the entries and resumes the checkpointed pretrainings where they stopped::
 
     python tools/grid_cache.py save --method maml --envs Walker2d --folds friction,joint
     python tools/grid_cache.py restore --method maml        # before rerunning the piece's command
@@ -13,7 +14,8 @@ only the rest::
 Only safetensors entries are carried: reading one rebuilds the registered method from its name and
 config and loads tensors, so nothing in the files runs code. ``restore`` refuses any other payload (a
 pickle would run code when loaded), checks each entry against its sidecar (sha256, size, method, config
-hash of the method as installed now) in the data home before keeping it, and removes what fails. An
+hash of the method as installed now) in the data home before keeping it, and removes what fails;
+checkpoints are tensors and JSON, checked against their sidecar's sha256 the same way. An
 entry's name hashes its job and the sha256 of the data it reads, so it is found again only where the
 same rollouts were regenerated (checked against the shipped manifest, on any machine).
 """
@@ -25,7 +27,7 @@ import json
 import shutil
 from pathlib import Path
 
-from fsbench import pretrain_cache
+from fsbench import checkpoint, pretrain_cache
 from fsbench.paths import data_home
 
 CARRY = Path("leaderboards/mini/pieces/pretrained")
@@ -46,6 +48,40 @@ def carry_out(entries: list[Path], dest: Path) -> list[str]:
             shutil.copyfile(src, dest / src.name)
         copied.append(path.stem)
     return copied
+
+
+def carry_out_checkpoints(job_dirs: list[Path], dest: Path) -> list[str]:
+    """Copy the intact checkpoint of each job directory (``<key>.d``) in ``job_dirs`` into ``dest/<key>.d``;
+    returns the keys copied (a directory without a checkpoint, or with a damaged one, is skipped)."""
+    copied = []
+    for job_dir in job_dirs:
+        try:
+            tensors, meta = checkpoint.read(job_dir)
+        except (FileNotFoundError, checkpoint.CheckpointError):
+            continue
+        target = dest / job_dir.name
+        checkpoint.clear(target)
+        checkpoint.save(target, tensors, meta)
+        print(f"checkpoint carried: {job_dir.name} at step {meta.get('step')}")
+        copied.append(job_dir.name[:-2])
+    return copied
+
+
+def carry_in_checkpoints(src: Path, cache_root: Path) -> tuple[list[str], list[str]]:
+    """Copy each carried checkpoint ``src/<key>.d`` into ``cache_root/<key>.d`` (read, checked and written
+    again, never copied blind). Returns (keys restored, lines on what was refused)."""
+    restored, refused = [], []
+    for job_dir in sorted(src.glob("*.d")):
+        try:
+            tensors, meta = checkpoint.read(job_dir)
+        except (FileNotFoundError, checkpoint.CheckpointError) as exc:
+            refused.append(f"{job_dir}: {exc}")
+            continue
+        target = cache_root / job_dir.name
+        target.mkdir(parents=True, exist_ok=True)
+        checkpoint.save(target, tensors, meta)
+        restored.append(job_dir.name[:-2])
+    return restored, refused
 
 
 def carry_in(src: Path, cache_root: Path, *, method: str, config_hash: str) -> tuple[list[str], list[str]]:
@@ -104,12 +140,29 @@ def main(argv: list[str] | None = None) -> int:
         entries = cache_entries(args.method, args.suite, args.seeds, {}, envs=set(filter(None, args.envs.split(","))),
                                 folds=set(filter(None, args.folds.split(","))))
         keys = carry_out([p for _, p in entries if p is not None], carried)
-        print(f"{len(keys)} of {len(entries)} pretrainings carried into {carried}")
+        unfinished = [job_dir(job, args.method, args.suite) for job, p in entries if p is None]
+        partial = carry_out_checkpoints(unfinished, carried)
+        print(f"{len(keys)} of {len(entries)} pretrainings carried into {carried}, "
+              f"{len(partial)} unfinished ones' checkpoints")
         return 0
-    restored, refused = carry_in(carried, data_home() / "pretrained" / args.suite / args.method,
-                                 method=args.method, config_hash=desc.config_hash)
-    print("\n".join(refused + [f"{len(restored)} entries restored into the data home from {carried}"]))
-    return 1 if refused else 0
+    root = data_home() / "pretrained" / args.suite / args.method
+    restored, refused = carry_in(carried, root, method=args.method, config_hash=desc.config_hash)
+    resumed, bad = carry_in_checkpoints(carried, root)
+    summary = f"{len(restored)} entries and {len(resumed)} checkpoints restored into the data home from {carried}"
+    print("\n".join([*refused, *bad, summary]))
+    return 1 if refused or bad else 0
+
+
+def job_dir(job: object, method: str, suite_name: str, device: str = "cpu") -> Path:
+    """The directory of ``job``'s pretraining in the data home (``<entry>.d``, where its checkpoint lives),
+    named as the runner names it: after the job and the sha256 of the data it reads."""
+    from fsbench.cells import units_of
+    from fsbench.store import Store
+    from fsbench.suite import get_suite
+
+    suite = get_suite(suite_name)
+    name = job.cache_name(Store(suite).dataset_hash(units_of(suite, [job])), device)  # type: ignore[attr-defined]
+    return data_home() / "pretrained" / suite.name / method / f"{name}.d"
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -602,7 +603,7 @@ class MAML(PolicyMethod):
                                     derive_seed("maml", "validation tasks", ctx.seed))
         self.samplers = (sampler, validation)  # what meta-training drew from (for inspection; not state)
         self.net, self.meta_curve = meta_train(net, sampler, validation, cfg, rng("maml", "tasks", ctx.seed),
-                                               ctx.report_progress)
+                                               ctx.report_progress, ctx)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {**super().state_dict(), **self.meta_curve.to_tensors()}
@@ -614,19 +615,74 @@ class MAML(PolicyMethod):
 
 def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation | None, cfg: MAML.Config,
                generator: np.random.Generator,
-               progress: Callable[[int, int, str], None] | None = None) -> tuple[PolicyNetwork, MetaCurve]:
+               progress: Callable[[int, int, str], None] | None = None,
+               checkpoints: PretrainContext | None = None) -> tuple[PolicyNetwork, MetaCurve]:
     """First-order MAML on ``net`` until the validation loss plateaus (or ``cfg.meta_iterations`` steps).
 
     Validates at step 0 and every ``cfg.meta_eval_interval`` steps (and after the last); returns the
     network with the best validated parameters and the curve. Without ``validation`` it runs all
     ``cfg.meta_iterations`` steps and keeps the last parameters. ``progress(step, cap, note)`` is called
-    after each validation (:meth:`fsbench.method.PretrainContext.report_progress`).
+    after each validation (:meth:`fsbench.method.PretrainContext.report_progress`). With ``checkpoints``
+    (the pretraining's context) it saves its whole state every ``cfg.meta_eval_interval`` steps and, if
+    a checkpoint is there when it starts, resumes from it: parameters, Adam's moments and step counts,
+    the best parameters, the plateau rule's state, the curve so far and the task generator's state, so
+    an interrupted and resumed meta-training ends with the same bits as one that ran through.
     """
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.meta_lr)
     curve = MetaCurve(val_shots=list(validation.shots) if validation else [])
     plateau = Plateau(cfg.meta_patience, cfg.meta_min_delta)
     best: dict[str, torch.Tensor] | None = None
     workspace = Workspace()
+
+    def save(step: int) -> None:
+        tensors = {f"net.{k}": v for k, v in net.state_dict().items()}
+        tensors.update({f"best.{k}": v for k, v in (best or {}).items()})
+        for i, moments in optimizer.state_dict()["state"].items():
+            tensors.update({f"adam.{i}.{k}": v.reshape(1) if k == "step" else v for k, v in moments.items()})
+        checkpoints.save_checkpoint(tensors, {  # type: ignore[union-attr]
+            "step": step, "generator": generator.bit_generator.state, "has_best": best is not None,
+            "plateau": [plateau.best, plateau.best_step, plateau.waited], "train_losses": curve.train_losses,
+            "val_steps": curve.val_steps, "val_losses": curve.val_losses})
+
+    def resume() -> int | None:
+        found = checkpoints.load_checkpoint() if checkpoints is not None else None
+        if found is None:
+            return None
+        start = (copy.deepcopy(net.state_dict()), copy.deepcopy(optimizer.state_dict()), generator.bit_generator.state)
+        try:
+            return restore(*found)
+        except (KeyError, ValueError, TypeError, RuntimeError, IndexError) as exc:  # intact, but not this run's
+            print(f"warning: MAML checkpoint does not fit this pretraining ({type(exc).__name__}: {exc}); "
+                  "starting over", file=sys.stderr)
+            net.load_state_dict(start[0])
+            optimizer.load_state_dict(start[1])
+            generator.bit_generator.state = start[2]
+            reset()
+            return None
+
+    def reset() -> None:
+        nonlocal best, curve, plateau
+        best, curve = None, MetaCurve(val_shots=list(validation.shots) if validation else [])
+        plateau = Plateau(cfg.meta_patience, cfg.meta_min_delta)
+
+    def restore(tensors: dict[str, torch.Tensor], meta: dict) -> int:
+        nonlocal best
+        net.load_state_dict({k[4:]: v for k, v in tensors.items() if k.startswith("net.")})
+        if meta["has_best"]:
+            best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
+        state = optimizer.state_dict()
+        moments: dict[int, dict[str, torch.Tensor]] = {}
+        for k, v in tensors.items():
+            if k.startswith("adam."):
+                _, i, name = k.split(".", 2)
+                moments.setdefault(int(i), {})[name] = v.reshape(()) if name == "step" else v
+        optimizer.load_state_dict({**state, "state": moments})
+        generator.bit_generator.state = meta["generator"]
+        plateau.best, plateau.best_step, plateau.waited = float(meta["plateau"][0]), *map(int, meta["plateau"][1:])
+        curve.train_losses = [float(x) for x in meta["train_losses"]]
+        curve.val_steps = [int(x) for x in meta["val_steps"]]
+        curve.val_losses = [[float(x) for x in row] for row in meta["val_losses"]]
+        return int(meta["step"])
 
     def validate(step: int) -> None:
         nonlocal best
@@ -640,8 +696,9 @@ def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation 
             progress(step, cfg.meta_iterations, f"val {float(per_k.mean()):.4f} (best {plateau.best:.4f} @ {plateau.best_step})")
 
     net.train()
-    step = 0
-    if validation is not None:
+    resumed = resume()
+    step = resumed or 0
+    if validation is not None and resumed is None:
         validate(0)
     while step < cfg.meta_iterations and not (validation is not None and plateau.stop):
         curve.train_losses.append(meta_step(net, optimizer, sampler.sample(cfg.meta_batch_size, generator),
@@ -649,6 +706,8 @@ def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation 
         step += 1
         if validation is not None and (step % cfg.meta_eval_interval == 0 or step == cfg.meta_iterations):
             validate(step)
+        if checkpoints is not None and step % cfg.meta_eval_interval == 0 and step < cfg.meta_iterations:
+            save(step)
     curve.steps = step
     curve.best_step = step
     if validation is not None and best is not None:
