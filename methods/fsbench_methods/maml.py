@@ -698,6 +698,8 @@ def meta_train(net: PolicyNetwork, sampler: TaskSampler, validation: Validation 
     net.train()
     resumed = resume()
     step = resumed or 0
+    if resumed is not None and progress is not None:
+        progress(step, cfg.meta_iterations, f"resumed from its checkpoint at step {step}")
     if validation is not None and resumed is None:
         validate(0)
     while step < cfg.meta_iterations and not (validation is not None and plateau.stop):
