@@ -21,9 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
-import stat
 import sys
 from collections.abc import Mapping
 from pathlib import Path
@@ -31,13 +29,17 @@ from typing import Any
 
 import torch
 
-from fsbench.store import atomic_write, atomic_write_json
+from fsbench.errors import DataError
+from fsbench.store import atomic_write, atomic_write_json, read_regular
 
 FORMAT = "fsbench.checkpoint/1"
 """The sidecar's ``format`` field."""
 
 SIDECAR = "checkpoint.json"
 """The file in ``cache_dir`` that names the current checkpoint's tensors and holds its JSON document."""
+
+MAX_SIDECAR_BYTES = 64 << 20
+"""Larger sidecars are refused unread (Meta-Learning's, with an 8000-step curve, is ~0.3 MB)."""
 
 _PAYLOAD = re.compile(r"^checkpoint-[0-9a-f]{16}\.safetensors$")
 
@@ -75,24 +77,22 @@ def read(cache_dir: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     from safetensors.torch import load as decode
 
     sidecar = Path(cache_dir) / SIDECAR
+    if not sidecar.exists() and not sidecar.is_symlink():
+        raise FileNotFoundError(sidecar)
     try:
-        doc = json.loads(sidecar.read_text())
-    except FileNotFoundError:
-        raise
-    except (OSError, ValueError) as exc:
+        doc = json.loads(_read(sidecar, MAX_SIDECAR_BYTES))
+    except ValueError as exc:
         raise CheckpointError(f"{sidecar}: unreadable ({exc})") from exc
     if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("meta"), dict) or \
             not isinstance(doc.get("tensors"), str) or not _PAYLOAD.match(doc["tensors"]) or \
             not isinstance(doc.get("size"), int) or not isinstance(doc.get("sha256"), str):
         raise CheckpointError(f"{sidecar}: not a checkpoint in format {FORMAT}")
     payload = Path(cache_dir) / doc["tensors"]
-    try:
-        st = os.lstat(payload)
-    except FileNotFoundError as exc:
-        raise CheckpointError(f"{payload}: missing (the checkpoint is incomplete)") from exc
-    if not stat.S_ISREG(st.st_mode) or st.st_size != doc["size"]:
+    if not payload.exists() and not payload.is_symlink():
+        raise CheckpointError(f"{payload}: missing (the checkpoint is incomplete)")
+    data = _read(payload, doc["size"])
+    if len(data) != doc["size"]:
         raise CheckpointError(f"{payload}: not a regular file of {doc['size']} bytes (truncated or modified)")
-    data = payload.read_bytes()
     if hashlib.sha256(data).hexdigest() != doc["sha256"]:
         raise CheckpointError(f"{payload}: does not match the sha256 in {SIDECAR} (damaged or modified)")
     try:
@@ -100,6 +100,17 @@ def read(cache_dir: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     except Exception as exc:  # a payload safetensors cannot parse: damaged, like a wrong checksum
         raise CheckpointError(f"{payload}: not safetensors ({type(exc).__name__}: {exc})") from exc
     return tensors, doc["meta"]
+
+
+def _read(path: Path, limit: int) -> bytes:
+    """``path``'s bytes through :func:`fsbench.store.read_regular` (FIFOs, devices and files over ``limit``
+    refused unread), never through a symlink; any refusal is a :class:`CheckpointError`."""
+    if path.is_symlink():
+        raise CheckpointError(f"{path}: a symlink, not a checkpoint file")
+    try:
+        return read_regular(path, limit)
+    except DataError as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc
 
 
 def load(cache_dir: Path | None) -> tuple[dict[str, torch.Tensor], dict[str, Any]] | None:

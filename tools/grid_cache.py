@@ -59,9 +59,7 @@ def carry_out_checkpoints(job_dirs: list[Path], dest: Path) -> list[str]:
             tensors, meta = checkpoint.read(job_dir)
         except (FileNotFoundError, checkpoint.CheckpointError):
             continue
-        target = dest / job_dir.name
-        checkpoint.clear(target)
-        checkpoint.save(target, tensors, meta)
+        checkpoint.save(dest / job_dir.name, tensors, meta)  # replaces an older carried one
         print(f"checkpoint carried: {job_dir.name} at step {meta.get('step')}")
         copied.append(job_dir.name[:-2])
     return copied
@@ -135,12 +133,17 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(desc.error)
     carried = args.carry / args.method
     if args.action == "save":
-        from maml_curves import cache_entries  # the grid's cache lookup (tools/maml_curves.py)
+        from maml_curves import cache_entries, entry_path  # the grid's cache lookup (tools/maml_curves.py)
+
+        from fsbench.store import Store
+        from fsbench.suite import get_suite
 
         entries = cache_entries(args.method, args.suite, args.seeds, {}, envs=set(filter(None, args.envs.split(","))),
                                 folds=set(filter(None, args.folds.split(","))))
         keys = carry_out([p for _, p in entries if p is not None], carried)
-        unfinished = [job_dir(job, args.method, args.suite) for job, p in entries if p is None]
+        suite = get_suite(args.suite)
+        root, store = data_home() / "pretrained" / suite.name / args.method, Store(suite)
+        unfinished = [entry_path(root, suite, store, job).with_suffix(".d") for job, p in entries if p is None]
         partial = carry_out_checkpoints(unfinished, carried)
         print(f"{len(keys)} of {len(entries)} pretrainings carried into {carried}, "
               f"{len(partial)} unfinished ones' checkpoints")
@@ -151,18 +154,6 @@ def main(argv: list[str] | None = None) -> int:
     summary = f"{len(restored)} entries and {len(resumed)} checkpoints restored into the data home from {carried}"
     print("\n".join([*refused, *bad, summary]))
     return 1 if refused or bad else 0
-
-
-def job_dir(job: object, method: str, suite_name: str, device: str = "cpu") -> Path:
-    """The directory of ``job``'s pretraining in the data home (``<entry>.d``, where its checkpoint lives),
-    named as the runner names it: after the job and the sha256 of the data it reads."""
-    from fsbench.cells import units_of
-    from fsbench.store import Store
-    from fsbench.suite import get_suite
-
-    suite = get_suite(suite_name)
-    name = job.cache_name(Store(suite).dataset_hash(units_of(suite, [job])), device)  # type: ignore[attr-defined]
-    return data_home() / "pretrained" / suite.name / method / f"{name}.d"
 
 
 if __name__ == "__main__":

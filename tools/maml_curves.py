@@ -40,6 +40,12 @@ from fsbench.store import Store
 from fsbench.suite import get_suite
 
 
+def entry_path(root: Path, suite: object, store: Store, job: PretrainJob, device: str = "cpu") -> Path:
+    """The name the runner gives ``job``'s cache entry under ``root`` (``<key>.pkl``; its payload, sidecar
+    and ``<key>.d`` directory sit beside it): the job and the sha256 of the data it reads."""
+    return root / f"{job.cache_name(store.dataset_hash(units_of(suite, [job])), device)}.pkl"  # type: ignore[arg-type]
+
+
 def cache_entries(method: str, suite_name: str, seeds: int, overrides: dict[str, str], device: str = "cpu",
                   envs: set[str] | None = None, folds: set[str] | None = None) -> list[tuple[PretrainJob, Path | None]]:
     """Every pretraining ``method`` does in a ``seeds``-seed grid over the suite (optionally only some envs /
@@ -67,8 +73,8 @@ def cache_entries(method: str, suite_name: str, seeds: int, overrides: dict[str,
     for job in plan(suite, RunConfig(methods=(method,), suite=suite_name, seeds=seeds), methods):
         if (envs and job.env not in envs) or (folds and job.fold not in folds):
             continue
-        hashes = [store.dataset_hash(units_of(suite, [job])), *older[job.env]]
-        paths = [root / f"{job.cache_name(h, device)}.pkl" for h in hashes]
+        paths = [entry_path(root, suite, store, job, device),
+                 *(root / f"{job.cache_name(h, device)}.pkl" for h in older[job.env])]
         found = next((p for p in paths if pretrain_cache.usable(p, name=method, config_hash=desc.config_hash)), None)
         if found is None:
             print(f"missing: {method} {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
