@@ -1,11 +1,14 @@
 """The maintainers' tools: ``tools/grid_pieces.py`` (what the committed grid pieces hold against the
-split's grid), ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end) and
-``tools/gait.py`` (HalfCheetah's back-running gait in pools and 0-shot policies)."""
+split's grid), ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end),
+``tools/gait.py`` (HalfCheetah's back-running gait in pools and 0-shot policies), ``tools/grid_cache.py``
+(carrying pretrainings across sessions), ``tools/grid_compare.py`` (old vs new tables) and
+``tools/assemble_grid.py`` (the pieces into the reference leaderboard)."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -207,3 +210,45 @@ def test_carried_checkpoints_are_checked_and_rewritten_not_copied_blind(tmp_path
     payload.write_bytes(payload.read_bytes()[:-1])
     restored, refused = carry.carry_in_checkpoints(tmp_path / "repo", tmp_path / "other")
     assert restored == [] and "truncated" in refused[0] and not (tmp_path / "other").exists()
+
+
+def _result(method: str, env: str, variant: str, shots: int, seed: int, loss: float, reward: float | None = None):
+    from fsbench.results import CellKey, CellResult
+
+    gen = np.random.default_rng([zlib.crc32(variant.encode()), shots, seed])
+    traj = tuple(float(x) for x in loss * gen.lognormal(0, 0.2, 8))
+    return CellResult(CellKey(method, "tiny", env, "mass", variant, shots, seed), "ok", "r",
+                      query_loss=float(np.mean(traj)), zero_action_loss=1.0, trajectory_losses=traj,
+                      trajectory_zero_losses=(1.0,) * len(traj), normalized_reward=reward, config_hash="h")
+
+
+def test_grid_compare_pairs_only_common_cells_and_marks_changes_beyond_their_interval():
+    compare = _load("grid_compare")
+    grid = [("Hopper", "v0"), ("Hopper", "v1"), ("Walker2d", "w0")]
+    old = [_result("maml", env, v, k, s, 0.1 if k else 0.5, reward=0.8) for env, v in grid for k in (0, 1)
+           for s in range(3)]
+    old += [_result("scratch", "Hopper", "v0", 1, s, 0.2) for s in range(3)]  # a method only the old grid has
+    # new: Hopper's 1-shot loss halves, its 0-shot is unchanged; Walker2d is absent (a partial grid)
+    new = [_result("maml", "Hopper", v, k, s, 0.05 if k else 0.5, reward=0.9) for v in ("v0", "v1") for k in (0, 1)
+           for s in range(3)]
+    text = compare.tables(old, new, reps=300)
+    assert "### maml" in text and "scratch" not in text and "Walker2d" not in text
+    rows = {line.split(" | ")[0]: line for line in text.splitlines() if line.startswith("| ")}
+    hopper = rows["| Hopper"].split(" | ")
+    old_0, new_0 = hopper[1].split(" -> ")
+    assert old_0 == new_0 and "*" not in new_0  # identical cells: never marked
+    assert " -> **" in hopper[2] and float(hopper[2].split("**")[1]) < 0.6 * float(hopper[2].split(" ->")[0])
+    assert rows["| normalised return"].split(" | ")[1:] == ["0.8000 -> 0.9000", "0.8000 -> 0.9000 |"]
+    worse = compare.tables(new, old, reps=300)
+    assert " -> *" in worse.splitlines()[4] and "**" not in worse.splitlines()[4]  # doubled: italics
+
+
+def test_assemble_refuses_an_incomplete_grid_and_never_previews_into_the_reference(tmp_path, monkeypatch, capsys):
+    assemble = _load("assemble_grid")
+    split, pieces = _write(tmp_path, [_cell(0)])  # one of the grid's two cells
+    with pytest.raises(SystemExit, match="not complete"):
+        assemble.main(["--pieces", str(pieces), "--split", str(split), "--out", str(tmp_path / "out")])
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    with pytest.raises(SystemExit, match="never writes into"):
+        assemble.main(["--pieces", str(pieces), "--split", str(split), "--partial"])
+    assert not (tmp_path / "out").exists()
