@@ -26,6 +26,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
+from fsbench.leaderboard import format_entry, format_interval
 from fsbench.report import load_results
 from fsbench.results import CellResult
 from fsbench.stats import OVERALL, Comparison, compare_sources
@@ -40,8 +41,8 @@ LEGEND = ("Each entry is `old -> new`, the means over the (variant, seed) cells 
 
 
 def fmt(value: float) -> str:
-    """``value`` to :data:`DIGITS` significant digits, as the leaderboards print it."""
-    return f"{value:.{DIGITS}g}" if abs(value) >= 1e-4 else f"{value:.{DIGITS}e}"
+    """``value`` to :data:`DIGITS` significant digits, fixed-point, as the leaderboards print a mean."""
+    return format_entry(value, 0.0, 0, DIGITS).split(" ")[0]
 
 
 def mark(text: str, c: Comparison) -> str:
@@ -93,7 +94,7 @@ def tables(old: Sequence[CellResult], new: Sequence[CellResult], methods: Sequen
                     continue
                 entry = f"{fmt(c.mean_b)} -> " + mark(fmt(c.mean_a), c)
                 if ratios:
-                    entry += f" ({c.ratio[0]:.3g} [{c.ratio[1]:.3g}, {c.ratio[2]:.3g}])"
+                    entry += f" ({format_interval(*c.ratio, digits=3)})"
                 row.append(entry)
             label = "overall, normalised" if env == OVERALL else env
             out.append(f"| {label} | " + " | ".join(row) + " |")
