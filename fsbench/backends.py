@@ -428,7 +428,13 @@ def _ray_session(workers: int, address: str | None) -> Iterator[Any]:
     Ray starts a node's workers with the environment of that node's ``ray start``, not the driver's:
     on a cluster, ``FSBENCH_HOME`` (and ``RAY_AUTH_TOKEN``) must be set before ``ray start`` on every
     node, and the store root the driver passes to the tasks must be the same path everywhere (README,
-    "Building and running on a cluster")."""
+    "Building and running on a cluster").
+
+    A local Ray runs its workers at the driver's priority (``worker_niceness`` 0), as the local
+    backend's workers run: Ray's default starts workers at nice 15, so on a machine with any other
+    busy process they got a small share of the CPU (measured here: a 6-cell run that takes 25 s alone
+    took 290-400 s beside the test suite's other process). A cluster's workers take the niceness of
+    each node's ``ray start`` (``RAY_worker_niceness=0 ray start ...`` sets it there)."""
     try:
         import ray
     except ImportError as exc:
@@ -442,7 +448,8 @@ def _ray_session(workers: int, address: str | None) -> Iterator[Any]:
             except (ConnectionError, RuntimeError, ValueError) as exc:  # e.g. no token, a Ray version mismatch
                 raise FsbenchError(f"could not join the Ray cluster at {address}: {exc}") from exc
         else:
-            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=max(1, workers), include_dashboard=False, log_to_driver=False,
+                     _system_config={"worker_niceness": 0})
         started = True
     try:
         yield ray

@@ -159,6 +159,8 @@ def _task(kind: str, arg: Any = None) -> Any:
         from threadpoolctl import threadpool_info
 
         return [(p["internal_api"], p["num_threads"]) for p in threadpool_info()]
+    if kind == "nice":  # this worker's scheduling priority
+        return os.nice(0)
     return arg * 2
 
 
@@ -199,6 +201,19 @@ def test_pool_workers_run_one_blas_thread_each() -> None:
     for pools in results:
         assert any(api == "openblas" for api, _ in pools), pools  # NumPy's OpenBLAS is loaded and seen
         assert all(n == 1 for _, n in pools), pools
+
+
+@pytest.mark.xdist_group("ray")
+def test_ray_workers_run_at_the_drivers_priority_like_local_workers() -> None:
+    """A local Ray's workers run at the driver's niceness, as the local pool's do. Ray's default, 15,
+    left them a few per cent of a core beside any other busy process (the test suite's second process
+    made a 25 s Ray run take 290-400 s)."""
+    pytest.importorskip("ray")
+    from fsbench.backends import run_local, run_ray
+
+    results, failed = run_ray(os.nice, [(0,)], workers=1)  # a function Ray's workers can import
+    assert failed == {}
+    assert results == [os.nice(0)] == run_local(_task, [("nice",)])[0]
 
 
 def test_ctrl_c_stops_the_pool_at_once(tmp_path: Path) -> None:
