@@ -159,8 +159,6 @@ def _task(kind: str, arg: Any = None) -> Any:
         from threadpoolctl import threadpool_info
 
         return [(p["internal_api"], p["num_threads"]) for p in threadpool_info()]
-    if kind == "nice":  # this worker's scheduling priority
-        return os.nice(0)
     return arg * 2
 
 
@@ -211,9 +209,9 @@ def test_ray_workers_run_at_the_drivers_priority_like_local_workers() -> None:
     pytest.importorskip("ray")
     from fsbench.backends import run_local, run_ray
 
-    results, failed = run_ray(os.nice, [(0,)], workers=1)  # a function Ray's workers can import
+    results, failed = run_ray(os.nice, [(0,)], workers=1)  # os.nice(0): the worker's niceness
     assert failed == {}
-    assert results == [os.nice(0)] == run_local(_task, [("nice",)])[0]
+    assert results == [os.nice(0)] == run_local(os.nice, [(0,)])[0]
 
 
 def test_ctrl_c_stops_the_pool_at_once(tmp_path: Path) -> None:

@@ -77,7 +77,7 @@ def cache_entries(method: str, suite_name: str, seeds: int, overrides: dict[str,
                  *(root / f"{job.cache_name(h, device)}.pkl" for h in older[job.env])]
         found = next((p for p in paths if pretrain_cache.usable(p, name=method, config_hash=desc.config_hash)), None)
         if found is None:
-            print(f"missing: {method} {job.env} fold {job.fold} seed {job.seed} ({', '.join(p.name for p in paths)})")
+            print(f"missing: {method} {job.env} fold {job.fold} seed {job.seed} (cache keys {', '.join(p.stem for p in paths)})")
         out.append((job, found))
     return out
 
