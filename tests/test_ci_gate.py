@@ -20,4 +20,4 @@ def test_ci_profile_passes_the_committed_reference(tmp_path: Path) -> None:
     report = check_profile(load_profile("ci"), load_reference(REFERENCE), results_path=tmp_path / "gate.sqlite")
     print(report.render())
     assert report.passed, report.render()
-    assert len(report.checks) == 6 and "matches" in report.data_note  # finetune, scratch x shots 0, 1, 10
+    assert len(report.checks) == 6 and "matches" in report.data_note  # finetune, scratch x shots 0, 1, 3

@@ -107,7 +107,7 @@ def test_method_map_compares_a_run_against_another_methods_reference() -> None:
 def test_profiles_parse_and_the_ci_profile_is_the_documented_grid() -> None:
     ci, tiny = load_profile("ci"), load_profile("tiny")
     assert {"ci", "tiny"} <= set(gate.available_profiles())
-    assert (ci.suite, ci.methods, ci.shots, ci.seeds, ci.episodes) == ("mini", ("finetune", "scratch"), (0, 1, 10), 3, 0)
+    assert (ci.suite, ci.methods, ci.shots, ci.seeds, ci.episodes) == ("mini", ("finetune", "scratch"), (0, 1, 3), 3, 0)
     assert (tiny.suite, tiny.methods, tiny.shots, tiny.seeds, tiny.episodes) == ("tiny", ("finetune", "scratch"), (0, 1, 10), 3, 0)
     from fsbench.suite import get_suite
 
@@ -139,6 +139,31 @@ def test_committed_ci_reference_matches_the_ci_profile() -> None:
     assert all(ref.scores[k]["seeds"] == list(range(ci.seeds)) for k in expected)
     md = (REPO / "leaderboards" / "ci" / "reference.md").read_text()
     assert ref.content_hash in md and ref.manifest_hash in md and ref.command in md and str(ref.date) in md
+
+
+def test_ci_reference_is_the_leaderboards_numbers() -> None:
+    """The gate's reference entries whose shots the mini reference grid also ran (0 and 1) are the
+    committed leaderboard's own cells: the same means over the same variants and seeds, to float
+    rounding (both runs are deterministic on one machine and batching does not change a cell's bits).
+    So the gate guards the published numbers, not a second set. A reference re-recorded on another
+    machine fails here on purpose: record it where the grid was run, or rerun the grid."""
+    import csv
+
+    ref, ci = load_reference(REPO / "leaderboards" / "ci" / "reference.json"), load_profile("ci")
+    with open(REPO / "leaderboards" / "mini" / "cells.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["status"] == "ok"]
+    grid_shots = {int(r["shots"]) for r in rows}
+    shared = [k for k in ci.shots if k in grid_shots]
+    assert shared == [0, 1], shared
+    variants = {v.split("/", 1)[1] for v in ci.variants or ()}
+    for method in ci.methods:
+        for k in shared:
+            cells = {(r["variant"], int(r["seed"])): float(r["query_loss"]) for r in rows
+                     if r["method"] == method and r["env"] == "Hopper" and int(r["shots"]) == k
+                     and r["variant"] in variants and int(r["seed"]) < ci.seeds}
+            assert len(cells) == len(variants) * ci.seeds, (method, k, sorted(cells))
+            entry = ref.scores[f"{method}/Hopper/{k}"]
+            assert entry["mean"] == pytest.approx(sum(cells.values()) / len(cells), rel=1e-9), (method, k)
 
 
 def test_plain_scores_json_is_a_reference_without_data_check(tmp_path: Path) -> None:
