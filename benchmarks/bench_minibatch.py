@@ -7,8 +7,9 @@ One thread, CPU time. For ``B`` stacked Hopper-sized networks (``W`` = 69,120 we
 ``m`` it times the parts of one step of :func:`fsbench.batched.fit_batch` separately: the forward and
 hand-written backward (``6 m W`` FLOPs per task), :class:`fsbench.batched.FlatAdam` (the default Adam
 since this benchmark was written), torch's single-tensor Adam over 64k-element slices of the flat buffer
-(the engine before it; the same bits) and torch's fused Adam (not bitwise across stacks, so not the
-default: ``tests/test_batched_adaptation.py``). It also measures the memory bandwidth of an
+(the engine before it; the same bits) and torch's fused Adam as the engine runs it with
+``adapt_fused_adam=true`` (over each task's tensors, :meth:`fsbench.batched.StackedPolicy.task_parameters`:
+bitwise the one-task fused path, but another rounding than the default Adam, so not the default). It also measures the memory bandwidth of an
 elementwise kernel at the buffer's size (``add(a, b, out=c)``, three arrays) and prints the roofline:
 
 - the matmuls' time at the measured matmul peak (``benchmarks/peak.py``);
@@ -71,7 +72,7 @@ def main() -> None:
     print(f"Hopper networks ({obs_dim} obs, {act_dim} actions, hidden 256, 256); 1 thread, CPU time; load average "
           f"{os.getloadavg()[0]:.1f}; float32 matmul peak {peak:.1f} GFLOP/s")
     print(f"{'B':>3s} {'m':>4s} {'fwd+bwd':>9s} {'FlatAdam':>9s} {'Adam old':>9s} {'fused':>9s} {'GB/s':>6s} "
-          f"{'% peak':>7s} {'ceiling':>8s} {'Adam share':>10s} {'step vs old':>11s}")
+          f"{'% peak':>7s} {'ceiling':>8s} {'Adam share':>10s} {'step vs old':>11s} {'fused step':>10s}")
     for b in (int(t) for t in args.tasks.split(",")):
         nets = [PolicyNetwork(obs_dim, act_dim) for _ in range(b)]
         stack = StackedPolicy(nets, {(i, k) for i in range(3) for k in ("weight", "bias")})
@@ -79,7 +80,7 @@ def main() -> None:
         stack.flat_grad.normal_(std=1e-3)
         flat = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4)
         old = torch.optim.Adam(stack.parameters(ADAM_CHUNK), lr=1e-3, weight_decay=1e-4)
-        fused = torch.optim.Adam(stack.parameters(ADAM_CHUNK), lr=1e-3, weight_decay=1e-4, fused=True)
+        fused = torch.optim.Adam(stack.task_parameters(), lr=1e-3, weight_decay=1e-4, fused=True)
         t_flat, t_old, t_fused = (per_call(o.step, args.repeats) for o in (flat, old, fused))
         gbs = bandwidth(stack.flat.numel(), args.repeats)
         for m in (int(v) for v in args.minibatches.split(",")):
@@ -91,10 +92,12 @@ def main() -> None:
             t_floor = ADAM_PASSES * 4 * weights * b / (gbs * 1e9)
             print(f"{b:3d} {m:4d} {1e6 * t_step:7.0f}us {1e6 * t_flat:7.0f}us {1e6 * t_old:7.0f}us {1e6 * t_fused:7.0f}us "
                   f"{gbs:6.1f} {100 * t_mm / (t_step + t_flat):6.1f}% {100 * t_mm / (t_mm + t_floor):7.1f}% "
-                  f"{100 * t_flat / (t_step + t_flat):9.0f}% {(t_step + t_old) / (t_step + t_flat):10.2f}x")
+                  f"{100 * t_flat / (t_step + t_flat):9.0f}% {(t_step + t_old) / (t_step + t_flat):10.2f}x "
+                  f"{(t_step + t_flat) / (t_step + t_fused):9.2f}x")
     print("% peak: the step's matmul FLOPs (6 m W per task) / (fwd+bwd + FlatAdam) / peak; ceiling: matmul time at "
           f"peak / (that + {ADAM_PASSES} x 4 bytes per weight at the GB/s column); Adam old: torch's Adam over "
-          f"{ADAM_CHUNK}-element slices, the engine's Adam before FlatAdam (same bits); fused: torch's fused Adam.")
+          f"{ADAM_CHUNK}-element slices, the engine's Adam before FlatAdam (same bits); fused: torch's fused Adam over "
+          "each task's tensors; fused step: a whole step with it against one with FlatAdam (other bits).")
 
 
 if __name__ == "__main__":

@@ -24,9 +24,9 @@ from fsbench.seeding import derive_seed
 from fsbench.training import BCConfig, FitResult, lr_schedule, optimizer, step_schedule
 
 ADAM_CHUNK = 1 << 16
-"""Elements per optimiser tensor when :func:`fit_batch` runs torch's fused Adam
-(:attr:`fsbench.training.BCConfig.fused_adam`) over the flat parameter buffer; the default Adam is
-:class:`FlatAdam`, in place over :data:`FLAT_ADAM_CHUNK`-element slices."""
+"""Elements per leaf tensor of :meth:`StackedPolicy.parameters` (the engine before :class:`FlatAdam` ran
+torch's Adam over such slices; ``benchmarks/bench_minibatch.py`` still times it). :func:`fit_batch` runs
+the default Adam as :class:`FlatAdam` and torch's fused Adam over :meth:`StackedPolicy.task_parameters`."""
 
 PREDICT_ROWS = 1 << 20
 """Rows (tasks x observations) per stacked forward in :func:`predict_stacked` (bounds its memory:
@@ -98,6 +98,23 @@ class StackedPolicy:
             leaf = self.flat[start:start + chunk].detach().requires_grad_()
             leaf.grad = self.flat_grad[start:start + chunk]
             out.append(leaf)
+        return out
+
+    def task_parameters(self) -> list[torch.Tensor]:
+        """Every task's trained tensors as leaf tensors of their own shape (views: an optimiser stepping
+        them updates the stacked weights), each with its gradient's view as ``.grad``; task by task.
+
+        For torch's fused Adam: its kernel rounds an element by its index within the tensor it is
+        handed (vectorised body or scalar tail), never by the tensor's address, so handing it each
+        task's tensors as the one-task path's ``fit`` does gives ``fit``'s bits, whatever the stack
+        (``tests/test_batched_adaptation.py``); slices of the flat buffer would not."""
+        out = []
+        for i in range(self.size):
+            for s in self.specs:
+                if s.trained:
+                    leaf = self.tensors[(s.layer, s.kind)][i].detach().requires_grad_()
+                    leaf.grad = self.grads[(s.layer, s.kind)][i]
+                    out.append(leaf)
         return out
 
     def weight(self, layer: int) -> torch.Tensor:
@@ -249,8 +266,8 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     x_all, y_all = torch.cat(xs), torch.cat(ys)  # (B * n, d): task i owns rows [i * n, (i + 1) * n)
     device = x_all.device
     opt: torch.optim.Optimizer
-    if config.fused_adam:  # torch's fused kernel over slices of the flat buffer
-        opt, sched = optimizer(stack.parameters(), config)
+    if config.fused_adam:  # torch's fused kernel over each task's tensors, as fit hands them to it
+        opt, sched = optimizer(stack.task_parameters(), config)
     else:  # fit's Adam (torch's default) as one in-place step over the flat buffer, fit's schedule
         opt = FlatAdam(stack.flat, stack.flat_grad, lr=config.lr, weight_decay=config.weight_decay)
         sched = lr_schedule(opt, config)

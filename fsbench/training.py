@@ -47,12 +47,13 @@ class BCConfig:
     large pool (Multi-Task pretraining on big folds) without changing the schedule's shape."""
     fused_adam: bool = False
     """Use torch's fused Adam kernel (one pass over the parameters, faster than the default
-    single-tensor Adam on a CPU: 1.1-1.5x for a whole adaptation at batch 8). The same update up to
-    float rounding, but not bitwise: the kernel rounds an element differently depending on its position
-    in the tensor, so :func:`fsbench.batched.fit_batch` with stacked parameters drifts from ``fit`` by an
-    ulp now and then, which BC's many steps amplify (~1e-6 relative in a query loss). Off by default,
-    so a cell's numbers never depend on how many cells were stacked with it; with the default Adam
-    ``fit_batch`` is bitwise ``fit``. A single network's pretraining (Multi-Task) is unaffected."""
+    single-tensor Adam on a CPU: ~1.8x per Adam step of stacked Hopper networks, 1.1-1.4x for a whole
+    adaptation at batch 8). The same update as the default Adam up to float rounding, not bitwise (so
+    other numbers than the reference grid's, which ran the default). :func:`fsbench.batched.fit_batch`
+    is bitwise ``fit`` with either: it hands the fused kernel each task's tensors as ``fit`` does
+    (:meth:`fsbench.batched.StackedPolicy.task_parameters`; the kernel rounds an element by its index
+    within the tensor it is given), so a cell's numbers never depend on how many cells were stacked with
+    it. Off by default because the committed reference numbers were made with the default Adam."""
 
     def __post_init__(self) -> None:
         if self.epoch_samples is not None and self.epoch_samples < 1:

@@ -69,7 +69,7 @@ def support(k: int, seed: int) -> Support:
     return Support(trajectories(k, 1000 + seed), OBS_SPACE, ACT_SPACE, seed)
 
 
-def pretrained(cls: type, epochs: int = 3) -> object:
+def pretrained(cls: type, epochs: int = 3, **overrides: object) -> object:
     base = PolicyNetwork(OBS, ACT)
     with torch.no_grad():  # the "base policy": the teacher, perturbed (so Fine-Tuning has something to fit)
         for p, q in zip(base.parameters(), teacher().parameters(), strict=True):
@@ -79,7 +79,7 @@ def pretrained(cls: type, epochs: int = 3) -> object:
                           device="cpu", cache_dir=Path(tempfile.gettempdir()), observation_space=OBS_SPACE,
                           action_space=ACT_SPACE, _base_policy=lambda: copy.deepcopy(base),
                           _training_tasks=lambda: tasks)
-    method = cls(method_config(cls, {"adapt_epochs": epochs, **SMALL.get(cls, {})}))
+    method = cls(method_config(cls, {"adapt_epochs": epochs, **SMALL.get(cls, {}), **overrides}))
     method.pretrain(ctx)
     return method
 
@@ -92,11 +92,8 @@ def assert_same_adaptation(one, batched) -> None:
     assert batched.fit_result.steps == one.fit_result.steps
 
 
-@pytest.mark.parametrize("cls", METHODS, ids=lambda c: c.__name__)
-def test_batched_equals_one_task(cls):
-    method = pretrained(cls)
-    assert batch_adaptable(method) and isinstance(method, BatchAdaptable)
-    supports = [support(1, 0), support(2, 1), support(0, 2), support(1, 3)]
+def adapt_both(method: object, supports: list[Support]) -> tuple[list, list]:
+    """Copies of ``method`` adapted one task at a time and together (:func:`adapt_many`), checked equal."""
     one = [copy.deepcopy(method) for _ in supports]
     for m, s in zip(one, supports, strict=True):
         m.adapt(s)
@@ -104,6 +101,15 @@ def test_batched_equals_one_task(cls):
     adapt_many(batched, supports)
     for a, b in zip(one, batched, strict=True):
         assert_same_adaptation(a, b)
+    return one, batched
+
+
+@pytest.mark.parametrize("cls", METHODS, ids=lambda c: c.__name__)
+def test_batched_equals_one_task(cls):
+    method = pretrained(cls)
+    assert batch_adaptable(method) and isinstance(method, BatchAdaptable)
+    supports = [support(1, 0), support(2, 1), support(0, 2), support(1, 3)]
+    one, batched = adapt_both(method, supports)
     # the schedule really ran: 125 minibatches of 8 per epoch at K = 1, 250 at K = 2, none at 0
     assert [m.fit_result.steps for m in batched] == [375, 750, 0, 375]
     assert batched[0].fit_result.lrs == [1e-3, 5e-4, 2.5e-4]
@@ -121,12 +127,23 @@ def test_batched_equals_one_task(cls):
         assert not torch.equal(batched[1].network.head.weight, method.network.head.weight)
 
 
+@pytest.mark.parametrize("cls", [FineTuning, HeadFineTuning], ids=lambda c: c.__name__)
+def test_batched_equals_one_task_with_fused_adam(cls):
+    """``adapt_fused_adam=true`` (torch's fused Adam, not the default) is bitwise the one-task path too,
+    for a method training every layer and one training the head only."""
+    method = pretrained(cls, epochs=1, adapt_fused_adam=True)
+    supports = [support(1, 0), support(2, 1), support(1, 3)]
+    one, _ = adapt_both(method, supports)
+    default = copy.deepcopy(pretrained(cls, epochs=1))
+    default.adapt(supports[0])  # the fused kernel is another rounding of the same update: other bits
+    assert not torch.equal(default.network.head.weight, one[0].network.head.weight)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("fused", [False, True])
 def test_fit_batch_equals_fit_over_seeds(seed, fused):
-    """The engine alone, with both Adam kernels: the same bits as ``fit`` per task with the default Adam
-    (float-close with the fused one, see the next test), a partial last minibatch (700 = 2 x 256 + 188)
-    and unequal sizes in one call."""
+    """The engine alone, with both Adam kernels: the same bits as ``fit`` per task, a partial last
+    minibatch (700 = 2 x 256 + 188) and unequal sizes in one call."""
     config = BCConfig(epochs=4, batch_size=256, fused_adam=fused, lr=3e-3, milestones=(0.5, 0.75))
     g = np.random.default_rng(seed)
     sizes = [700, 1000, 700]
@@ -136,32 +153,54 @@ def test_fit_batch_equals_fit_over_seeds(seed, fused):
     ref = [copy.deepcopy(n) for n in nets]
     ref_results = [fit(r, o, a, config, seed=seed * 10 + i) for i, (r, (o, a)) in enumerate(zip(ref, data, strict=True))]
     results = fit_batch(nets, [o for o, _ in data], [a for _, a in data], config, [seed * 10 + i for i in range(3)])
-    if not fused:
-        assert results == ref_results
-    assert [r.steps for r in results] == [r.steps for r in ref_results]
-    np.testing.assert_allclose([r.losses for r in results], [r.losses for r in ref_results], rtol=1e-5)
+    assert results == ref_results
     for r, n in zip(ref, nets, strict=True):
         for p, q in zip(r.parameters(), n.parameters(), strict=True):
-            assert torch.equal(p, q) if not fused else torch.allclose(p, q, rtol=1e-5, atol=1e-7)
+            assert torch.equal(p, q)
 
 
-def test_default_adam_is_bitwise_whatever_the_stack_over_many_small_steps():
-    """Why the default Adam is the default: over the protocol's many minibatch-8 steps, a network adapted
-    alone and the same network stacked with 2 others end bitwise equal with it; the fused kernel rounds
-    an element by its position in the (stacked) tensor and drifts (measured here: ~6e-8 after 250 steps),
-    so with it a cell's numbers would depend on how many cells the runner stacked beside it."""
+@pytest.mark.parametrize("fused", [False, True])
+def test_adam_is_bitwise_whatever_the_stack_over_many_small_steps(fused):
+    """Over the protocol's many minibatch-8 steps, a network adapted alone and the same network stacked
+    with 2 others (at every position, and in a stack of another size) end bitwise equal, with either
+    Adam, so a cell's numbers never depend on how many cells the runner stacked beside it. (The fused
+    kernel rounds an element by its index within the tensor it is handed: over 64k-element slices of the
+    flat buffer, as the engine once ran it, the stacked copies drifted by ~6e-8 after 250 steps.)"""
     g = np.random.default_rng(0)
     obs = g.standard_normal((1000, OBS)).astype(np.float32)
     act = np.tanh(g.standard_normal((1000, ACT))).astype(np.float32)
     net = PolicyNetwork(OBS, ACT)
-    config = BCConfig(epochs=2)
-    assert (config.batch_size, config.fused_adam) == (8, False)
+    config = BCConfig(epochs=2, fused_adam=fused)
+    assert config.batch_size == 8 and BCConfig().fused_adam is False
     alone = copy.deepcopy(net)
     fit(alone, obs, act, config, seed=3)
-    stacked = [copy.deepcopy(net) for _ in range(3)]
-    fit_batch(stacked, [obs] * 3, [act] * 3, config, [3] * 3)
-    for p, q in zip(alone.parameters(), stacked[0].parameters(), strict=True):
-        assert torch.equal(p, q)
+    for size in (3, 5):
+        stacked = [copy.deepcopy(net) for _ in range(size)]
+        fit_batch(stacked, [obs] * size, [act] * size, config, [3] * size)
+        for other in stacked:
+            for p, q in zip(alone.parameters(), other.parameters(), strict=True):
+                assert torch.equal(p, q)
+
+
+def test_fused_adam_over_flat_slices_is_not_bitwise():
+    """The counterfactual that makes :meth:`StackedPolicy.task_parameters` necessary: torch's fused Adam
+    over 64k-element slices of the stacked buffer (:meth:`StackedPolicy.parameters`) rounds some elements
+    differently from the same tensors stepped one network at a time. If torch ever stops doing so this
+    test fails, and the note in :meth:`~fsbench.batched.StackedPolicy.task_parameters` is out of date."""
+    from fsbench.batched import StackedPolicy
+
+    g = torch.Generator().manual_seed(0)
+    nets = [PolicyNetwork(OBS, ACT) for _ in range(3)]
+    trained = {(i, k) for i in range(len(nets[0].linear_layers())) for k in ("weight", "bias")}
+    sliced, per_task = StackedPolicy(nets, trained), StackedPolicy(nets, trained)
+    opts = [torch.optim.Adam(sliced.parameters(), lr=1e-3, fused=True),
+            torch.optim.Adam(per_task.task_parameters(), lr=1e-3, fused=True)]
+    for _ in range(250):
+        grad = torch.randn(sliced.flat_grad.shape, generator=g) * 1e-2
+        for stack, opt in zip((sliced, per_task), opts, strict=True):
+            stack.flat_grad.copy_(grad)
+            opt.step()
+    assert not torch.equal(sliced.flat, per_task.flat)
 
 
 @pytest.mark.parametrize("weight_decay", [0.0, 1e-4])

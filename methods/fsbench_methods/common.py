@@ -50,11 +50,11 @@ class AdaptationConfig:
     all; 50-shot 6250 per epoch. That costs ~4-5x protocol 1's adaptation CPU, bought for the accuracy.
     ``--method-config adapt_batch_size=256`` reproduces protocol 1's adaptation (fsbench-methods 0.1.0)."""
     adapt_fused_adam: bool = False
-    """Adapt with torch's fused Adam kernel (:attr:`fsbench.training.BCConfig.fused_adam`): 1.1-1.5x
+    """Adapt with torch's fused Adam kernel (:attr:`fsbench.training.BCConfig.fused_adam`): 1.1-1.4x
     faster adaptation at batch 8 on a CPU (``benchmarks/bench_adaptation.py --batched``), the same
-    update up to float rounding. Off by default: the kernel rounds an element differently depending on
-    where it falls in the (stacked) tensor, so a cell's numbers would depend on how many cells the runner
-    stacked with it (workers, memory budget, backend); with the default Adam they do not, bitwise."""
+    update up to float rounding. Batched or one task at a time, bitwise the same cell (as with the
+    default Adam). Off by default: the reference grid ran the default Adam, and the fused kernel's
+    other rounding gives other numbers (seed-noise level, not bit for bit the leaderboard's)."""
 
     def __post_init__(self) -> None:
         check_config(self)
