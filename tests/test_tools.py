@@ -1,8 +1,9 @@
 """The maintainers' tools: ``tools/grid_pieces.py`` (what the committed grid pieces hold against the
 split's grid), ``tools/maml_curves.py`` (Meta-Learning curves kept per piece, drawn at the end),
 ``tools/gait.py`` (HalfCheetah's back-running gait in pools and 0-shot policies), ``tools/grid_cache.py``
-(carrying pretrainings across sessions), ``tools/grid_compare.py`` (old vs new tables) and
-``tools/assemble_grid.py`` (the pieces into the reference leaderboard)."""
+(carrying pretrainings across sessions), ``tools/grid_compare.py`` (old vs new tables),
+``tools/assemble_grid.py`` (the pieces into the reference leaderboard) and ``tools/maml_cap_check.py``
+(a longer-capped Meta-Learning rerun against the grid)."""
 
 from __future__ import annotations
 
@@ -252,3 +253,30 @@ def test_assemble_refuses_an_incomplete_grid_and_never_previews_into_the_referen
     with pytest.raises(SystemExit, match="never writes into"):
         assemble.main(["--pieces", str(pieces), "--split", str(split), "--partial"])
     assert not (tmp_path / "out").exists()
+
+
+def test_the_committed_cap_check_pairs_the_grids_own_cells_and_curves():
+    """``leaderboards/mini/maml_cap16000.json`` (README, "What the 8000 cap costs the reference numbers"):
+    each paired cell's grid loss is the committed leaderboard's cell, its ratio is rerun / grid, and the
+    rerun's validation curve equals the committed curve of the same pretraining up to the grid's cap, so
+    the two runs differ by the cap only."""
+    import csv
+
+    check = _load("maml_cap_check")
+    grid_dir = TOOLS.parent / "leaderboards" / "mini"
+    runs = json.loads((grid_dir / "maml_cap16000.json").read_text())
+    with open(grid_dir / "cells.csv", newline="") as f:
+        grid = {(r["env"], r["variant"], int(r["seed"]), int(r["shots"])): float(r["query_loss"])
+                for r in csv.DictReader(f) if r["method"] == "maml"}
+    committed = {(c["env"], c["fold"], c["seed"]): c for c in json.loads((grid_dir / "maml_curves.json").read_text())}
+    assert {(r["env"], r["fold"]) for r in runs} == {("Hopper", "mass"), ("HalfCheetah", "joint")}
+    for run in runs:
+        assert run["grid_steps"] < run["steps"] < run["cap"] and run["best_step"] <= run["steps"]  # plateaued
+        assert [c["shots"] for c in run["cells"]] == [0, 1, 10, 25, 50]
+        for c in run["cells"]:
+            assert c["grid_loss"] == grid[(run["env"], c["variant"], c["seed"], c["shots"])]
+            assert c["ratio"] == pytest.approx(c["loss"] / c["grid_loss"])
+        old = committed[(run["env"], run["fold"], run["seed"])]
+        for step in range(0, run["grid_steps"] + 1, 1000):
+            assert check.mean_val(run, step) == pytest.approx(check.mean_val(old, step), rel=1e-4), step
+        assert check.mean_val(run, run["best_step"]) < check.mean_val(old, old["best_step"])

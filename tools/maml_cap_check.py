@@ -1,0 +1,90 @@
+"""How far the reference Meta-Learning is from converged: a longer-capped rerun against the grid's cells.
+
+The reference grid caps MAML at ``meta_iterations = 8000`` meta-steps and most of its 33 pretrainings
+were still improving there (``leaderboards/mini/maml_curves.md``). This compares a rerun of one
+(env, fold, seed) with a higher cap, so that the plateau rule (``Plateau`` in ``fsbench_methods.maml``)
+decides, against the committed grid:
+
+- the meta-validation curve (the stopping rule's proxy on training-fold data) of the rerun, from the
+  pretrained-method cache (:func:`maml_curves.curves`), next to the committed curve of the same
+  pretraining;
+- the evaluated cells, paired: the same seed gives the same support and query, so the ratio
+  rerun / grid isolates the longer meta-training.
+
+    fsbench run --method maml --envs Hopper --variants Hopper/massinc-200-torsogeom --shots 0,1,10,25,50 \\
+        --seeds 1 --episodes 5 --method-config meta_iterations=16000 --results hopper-mass-16k.sqlite
+    python tools/maml_cap_check.py --cap 16000 --run Hopper mass hopper-mass-16k.sqlite \\
+        --out leaderboards/mini/maml_cap16000.json
+
+It reads the cache of the data home the run used (``FSBENCH_HOME``) and prints a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sqlite3
+import sys
+from pathlib import Path
+
+TOOLS = Path(__file__).resolve().parent
+REPO = TOOLS.parent
+sys.path.insert(0, str(TOOLS))
+
+from maml_curves import curves  # tools/ is on sys.path (not a package)
+
+
+def mean_val(curve: dict, step: int) -> float | None:
+    """The validation loss (mean over the validated K) at ``step``, or None if not validated there."""
+    for s, losses in zip(curve["val_steps"], curve["val_losses"], strict=True):
+        if s == step:
+            return sum(losses) / len(losses)
+    return None
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cap", type=int, required=True, help="the rerun's meta_iterations")
+    ap.add_argument("--run", nargs=3, action="append", metavar=("ENV", "FOLD", "RESULTS"), required=True,
+                    help="a rerun: env, fold (category) and its results store (seed 0, one evaluated variant)")
+    ap.add_argument("--grid", type=Path, default=REPO / "leaderboards" / "mini")
+    ap.add_argument("--out", type=Path, help="write the curves and paired cells as JSON")
+    args = ap.parse_args()
+    grid = [r for r in csv.DictReader((args.grid / "cells.csv").open()) if r["method"] == "maml" and r["status"] == "ok"]
+    committed = {(c["env"], c["fold"], int(c["seed"])): c for c in json.loads((args.grid / "maml_curves.json").read_text())}
+    out = []
+    for env, fold, results in args.run:
+        with sqlite3.connect(results) as con:
+            rows = list(con.execute("select variant, seed, shots, query_loss, reward from cells "
+                                    "where status = 'ok' and method = 'maml' and env = ? and fold = ?", (env, fold)))
+        seeds = {seed for _, seed, *_ in rows}
+        (new,) = [c for c in curves("mini", max(seeds) + 1, {"meta_iterations": str(args.cap)}, envs={env}, folds={fold})
+                  if c["seed"] in seeds]
+        old = committed[(env, fold, new["seed"])]
+        marks = [s for s in range(2000, args.cap + 1, 2000) if mean_val(new, s) is not None]
+        print(f"\n{env}, fold {fold}, seed {new['seed']}: cap {args.cap} ran {new['steps']} steps, kept step "
+              f"{new['best_step']} (grid: {old['steps']} steps, kept {old['best_step']})")
+        print("validation loss: " + ", ".join(f"{s}: {mean_val(new, s):.5f}" for s in marks)
+              + f"; at the kept step {mean_val(new, new['best_step']):.5f}"
+              + f" (grid at its kept step {mean_val(old, old['best_step']):.5f})")
+        print("\n| variant | shots | grid query MSE | rerun | rerun / grid | grid return | rerun return |\n|---|---|---|---|---|---|---|")
+        cells = []
+        for variant, seed, shots, loss, reward in sorted(rows, key=lambda r: (r[0], r[2])):
+            (g,) = [r for r in grid if r["env"] == env and r["variant"] == variant and int(r["seed"]) == seed
+                    and int(r["shots"]) == shots]
+            gl, gr = float(g["query_loss"]), float(g["reward"]) if g["reward"] else None
+            cells.append({"variant": variant, "seed": seed, "shots": shots, "grid_loss": gl, "loss": loss,
+                          "ratio": loss / gl, "grid_reward": gr, "reward": reward})
+            print(f"| {variant} | {shots} | {gl:.5g} | {loss:.5g} | {loss / gl:.3f} | "
+                  f"{'' if gr is None else f'{gr:.0f}'} | {'' if reward is None else f'{reward:.0f}'} |")
+        out.append({"env": env, "fold": fold, "seed": new["seed"], "cap": args.cap, "steps": new["steps"],
+                    "best_step": new["best_step"], "val_steps": new["val_steps"], "val_losses": new["val_losses"],
+                    "grid_steps": old["steps"], "grid_best_step": old["best_step"], "cells": cells})
+    if args.out:
+        args.out.write_text(json.dumps(out, indent=1) + "\n")
+        print(f"\nwrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
