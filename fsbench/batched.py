@@ -42,6 +42,13 @@ class _Tensor:
     trained: bool
 
 
+def _leaf(view: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
+    """``view`` as a leaf tensor sharing its storage, with ``grad`` (a view too) as its ``.grad``."""
+    leaf = view.detach().requires_grad_()
+    leaf.grad = grad
+    return leaf
+
+
 class StackedPolicy:
     """``B`` PolicyNetworks of one shape as stacked tensors: weights ``(B, out, in)``, biases ``(B, out)``.
 
@@ -93,12 +100,8 @@ class StackedPolicy:
     def parameters(self, chunk: int = ADAM_CHUNK) -> list[torch.Tensor]:
         """The flat buffer as leaf tensors of ``chunk`` elements (views: an optimiser stepping them
         updates the stacked weights), each with its slice of ``flat_grad`` as ``.grad``."""
-        out = []
-        for start in range(0, self.flat.numel(), chunk):
-            leaf = self.flat[start:start + chunk].detach().requires_grad_()
-            leaf.grad = self.flat_grad[start:start + chunk]
-            out.append(leaf)
-        return out
+        return [_leaf(self.flat[start:start + chunk], self.flat_grad[start:start + chunk])
+                for start in range(0, self.flat.numel(), chunk)]
 
     def task_parameters(self) -> list[torch.Tensor]:
         """Every task's trained tensors as leaf tensors of their own shape (views: an optimiser stepping
@@ -108,14 +111,8 @@ class StackedPolicy:
         handed (vectorised body or scalar tail), never by the tensor's address, so handing it each
         task's tensors as the one-task path's ``fit`` does gives ``fit``'s bits, whatever the stack
         (``tests/test_batched_adaptation.py``); slices of the flat buffer would not."""
-        out = []
-        for i in range(self.size):
-            for s in self.specs:
-                if s.trained:
-                    leaf = self.tensors[(s.layer, s.kind)][i].detach().requires_grad_()
-                    leaf.grad = self.grads[(s.layer, s.kind)][i]
-                    out.append(leaf)
-        return out
+        keys = [(s.layer, s.kind) for s in self.specs if s.trained]
+        return [_leaf(self.tensors[key][i], self.grads[key][i]) for i in range(self.size) for key in keys]
 
     def weight(self, layer: int) -> torch.Tensor:
         return self.tensors[(layer, "weight")]

@@ -134,7 +134,7 @@ def test_batched_equals_one_task_with_fused_adam(cls):
     method = pretrained(cls, epochs=1, adapt_fused_adam=True)
     supports = [support(1, 0), support(2, 1), support(1, 3)]
     one, _ = adapt_both(method, supports)
-    default = copy.deepcopy(pretrained(cls, epochs=1))
+    default = pretrained(cls, epochs=1)
     default.adapt(supports[0])  # the fused kernel is another rounding of the same update: other bits
     assert not torch.equal(default.network.head.weight, one[0].network.head.weight)
 

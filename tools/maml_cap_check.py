@@ -32,15 +32,13 @@ TOOLS = Path(__file__).resolve().parent
 REPO = TOOLS.parent
 sys.path.insert(0, str(TOOLS))
 
-from maml_curves import curves  # tools/ is on sys.path (not a package)
+import maml_curves  # tools/ is on sys.path (not a package)
 
 
 def mean_val(curve: dict, step: int) -> float | None:
     """The validation loss (mean over the validated K) at ``step``, or None if not validated there."""
-    for s, losses in zip(curve["val_steps"], curve["val_losses"], strict=True):
-        if s == step:
-            return sum(losses) / len(losses)
-    return None
+    steps = curve["val_steps"]
+    return float(maml_curves.mean_val(curve)[steps.index(step)]) if step in steps else None
 
 
 def main() -> None:
@@ -59,7 +57,7 @@ def main() -> None:
             rows = list(con.execute("select variant, seed, shots, query_loss, reward from cells "
                                     "where status = 'ok' and method = 'maml' and env = ? and fold = ?", (env, fold)))
         seeds = {seed for _, seed, *_ in rows}
-        (new,) = [c for c in curves("mini", max(seeds) + 1, {"meta_iterations": str(args.cap)}, envs={env}, folds={fold})
+        (new,) = [c for c in maml_curves.curves("mini", max(seeds) + 1, {"meta_iterations": str(args.cap)}, envs={env}, folds={fold})
                   if c["seed"] in seeds]
         old = committed[(env, fold, new["seed"])]
         marks = [s for s in range(2000, args.cap + 1, 2000) if mean_val(new, s) is not None]

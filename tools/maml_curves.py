@@ -117,7 +117,8 @@ def _marks(rows: list[dict]) -> list[int]:
     return [0, 500, 1000, 1500, 2000] if longest <= 2000 else [0, 500, 1000, 2000, *range(4000, longest + 1, 2000)]
 
 
-def _mean_val(c: dict) -> np.ndarray:
+def mean_val(c: dict) -> np.ndarray:
+    """The validation loss of each validation of curve ``c``, averaged over the validated K."""
     return np.asarray(c["val_losses"], dtype=np.float64).mean(axis=1)
 
 
@@ -126,7 +127,7 @@ def table(rows: list[dict]) -> str:
     lines = ["| env | fold | seed | steps run | kept step | " + " | ".join(f"val @ {m}" for m in marks)
              + " | change over the last 500 steps |", "|" + "---|" * (6 + len(marks))]
     for c in rows:
-        val, steps = _mean_val(c), np.asarray(c["val_steps"])
+        val, steps = mean_val(c), np.asarray(c["val_steps"])
         at = [f"{val[steps == m][0]:.4f}" if (steps == m).any() else "" for m in marks]
         last = steps[-1]
         before = val[steps <= last - 500]
@@ -146,7 +147,7 @@ def figure(rows: list[dict], out: Path) -> None:
     fig, axes = plt.subplots(1, len(envs), figsize=(4.2 * len(envs), 3.4), squeeze=False)
     for ax, env in zip(axes[0], envs, strict=True):
         for c in (c for c in rows if c["env"] == env):
-            ax.plot(c["val_steps"], _mean_val(c), lw=1, label=f"{c['fold']} s{c['seed']}")
+            ax.plot(c["val_steps"], mean_val(c), lw=1, label=f"{c['fold']} s{c['seed']}")
         ax.set_yscale("log")
         ax.set_title(f"{env}: MAML meta-validation loss")
         ax.set_xlabel("meta-step")
