@@ -12,8 +12,10 @@ of every repeat and the best and median per worker count. Build the store once w
 build --suite tiny --root TINY_ROOT``. Compare trees on the same machine, interleaved, and with the
 same load: on a shared machine the figures are noisy, hence the repeats.
 
-``--pool-only`` times the supervisor alone: starting ``--workers`` spawned workers that import the
-runner and torch (what every ``fsbench run`` pays once), and the round trip of a trivial task.
+``--pool-only`` times the supervisor alone, spawned and forked from the fork server
+(``fsbench.backends.worker_context``): starting ``--workers`` workers that import the runner and torch
+(what every ``fsbench run`` pays once), three pools one after another in one process (a test session or
+a script that runs several grids), and the round trip of a trivial task.
 """
 
 from __future__ import annotations
@@ -50,26 +52,32 @@ def _noop(i: int) -> int:
     return i
 
 
-def _import_runner() -> int:
-    import torch  # noqa: F401 - what a runner task's first call imports
+def _import_runner() -> float:
+    """Imports what a runner task's first call imports; returns this worker's CPU seconds since it started
+    (a forked process's CPU clock starts at the fork)."""
+    import torch  # noqa: F401
 
     import fsbench.runner  # noqa: F401
 
-    return 0
+    return time.process_time()
 
 
-def pool_only(workers: int, tasks: int) -> None:
+def pool_only(workers: int, tasks: int, start: str) -> None:
+    """Start-up of one pool of ``workers`` with workers started by ``start``: wall seconds until each has
+    imported torch and the runner, and the CPU seconds the workers spent on it (the fork server's own
+    one-time import, in the first forkserver pool of a process, is not in that figure: it is in the wall)."""
     from fsbench.backends import LocalPool
 
+    os.environ["FSBENCH_WORKER_START"] = start
     with LocalPool(workers) as pool:
         t0 = time.perf_counter()
-        pool.map(_import_runner, [()] * workers)
-        start = time.perf_counter() - t0
+        cpu, _ = pool.map(_import_runner, [()] * workers)
+        start_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         pool.map(_noop, [(i,) for i in range(tasks)])
         per_task = (time.perf_counter() - t0) / tasks
-    print(f"LocalPool({workers}): start-up with torch + fsbench.runner imported {start:.2f} s; "
-          f"{per_task * 1e3:.2f} ms per trivial task ({tasks} tasks)")
+    print(f"{start:10s} LocalPool({workers}): start-up with torch + fsbench.runner imported {start_s:.2f} s wall, "
+          f"{sum(cpu):.2f} CPU-s in the workers; {per_task * 1e3:.2f} ms per trivial task ({tasks} tasks)", flush=True)
 
 
 def main() -> None:
@@ -84,8 +92,13 @@ def main() -> None:
     parser.add_argument("--pool-only", action="store_true", help="time the worker pool alone (no --root needed)")
     a = parser.parse_args()
     if a.pool_only:
-        for w in a.workers:
-            pool_only(w, 200)
+        # Each start method in a fresh interpreter (the fork server lives as long as its driver), three
+        # pools one after another in it: the first forkserver pool starts the server, the next ones fork.
+        for start in ("spawn", "forkserver"):
+            for w in a.workers:
+                code = (f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_isolation as b; "
+                        f"[b.pool_only({w}, 200, {start!r}) for _ in range(3)]")
+                subprocess.run([sys.executable, "-c", code], check=True)
         return
     if not a.root:
         parser.error("--root is required (a built tiny store)")

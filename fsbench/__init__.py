@@ -12,7 +12,7 @@ from __future__ import annotations
 import os as _os
 
 # MKL's conditional numerical reproducibility, strict mode, before torch runs its first matrix product
-# (MKL reads it once, at its first call; the runner's spawned workers inherit it). Without it MKL picks
+# (MKL reads it once, at its first call; the runner's workers inherit it). Without it MKL picks
 # small-matrix kernels by the operands' memory alignment, so a minibatch gathered into a fresh tensor and
 # the same rows viewed inside a stacked batch can round differently (measured: the batched cell engine
 # drifted from the one-task path by 1e-6 relative in one tiny-suite cell at minibatch 8, on partial

@@ -3,8 +3,9 @@
 Both map a picklable, module-level function over a list of argument tuples and report each task's
 result or error by index; one failed task never stops the others.
 
-- ``local`` (:class:`LocalPool`): a small supervisor of spawned worker processes, one task at a time
-  per worker over a pipe, workers reused across tasks. Tasks never run in the calling (driver)
+- ``local`` (:class:`LocalPool`): a small supervisor of worker processes (forked from a server that
+  imported torch once, or spawned: :func:`worker_context`), one task at a time per worker over a pipe,
+  workers reused across tasks. Tasks never run in the calling (driver)
   process, also with one worker, so a task that kills its process (``os._exit``, a segfault, the OOM
   killer) or hangs fails alone: the supervisor sees the worker's exit (or the ``timeout``), records
   the cause for exactly that task ("worker died (exit code 3) ..."; "killed by signal 11 (SIGSEGV)";
@@ -53,11 +54,25 @@ OnDone = Callable[[int, Any, str | None], None] | None
 Map = Callable[..., tuple[list[Any], dict[int, str]]]
 """``map(fn, tasks, poll=None, on_done=None) -> (results in index order, {index: error})``."""
 
+WORKER_START_ENV = "FSBENCH_WORKER_START"
+"""Environment variable choosing how :class:`LocalPool` starts workers: ``forkserver`` (the default where
+the platform has it) or ``spawn``."""
+FORKSERVER_PRELOAD = ("fsbench._preload",)
+"""What the fork server imports once (:mod:`fsbench._preload`: NumPy, torch, Gymnasium, MuJoCo) before it
+forks workers, so a worker starts in milliseconds instead of importing torch again."""
+
 STOP_GRACE_S = 2.0
+"""How long a worker asked to exit (end of a map) may take before it is killed."""
 STARTUP_GRACE_S = 120.0
 """Extra time a task's ``timeout`` allows before its worker reports the start (a fresh worker imports
 torch first, which takes seconds on a loaded machine; the task's own clock starts after that)."""
-"""How long a worker asked to exit (end of a map) may take before it is killed."""
+
+
+DEFAULT_TASK_TIMEOUT_S = 3600.0
+"""``fsbench run``'s per-task time limit. The reference methods' slowest task on ``mini`` (Multi-Task's
+pretraining, ~15M samples at ~100k samples/s on one core) takes minutes, so an hour is generous on a
+loaded machine while a hung method still costs at most an hour per task; pass ``--timeout 0`` for
+suites as large as ``imujoco``, whose pretraining on ~100 variants can take hours."""
 
 
 class Interrupted(KeyboardInterrupt):
@@ -157,22 +172,37 @@ class _Outcomes:
 # ------------------------------------------------------------------------------------------ local workers
 
 
-def _die_with_parent(parent: int) -> None:
-    """Make this worker die as soon as its driver does, however the driver ends."""
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _die_with_parent(driver: int) -> None:
+    """Make this worker die as soon as its driver does, however the driver ends.
+
+    The worker's parent is the driver (spawn) or the fork server, which exits as soon as its driver
+    does (its end of a pipe only the driver holds reaches end of file), so the kernel's parent-death
+    signal on the parent covers both."""
+    parent = os.getppid()
     if sys.platform.startswith("linux"):
         try:
             import ctypes
 
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # PR_SET_PDEATHSIG
-                if os.getppid() != parent:  # the driver died before prctl took effect
+                if os.getppid() != parent or not _alive(driver):  # it died before prctl took effect
                     os._exit(1)
                 return
         except (OSError, AttributeError):
             pass
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while os.getppid() == parent and _alive(driver):
             time.sleep(0.5)
         os._exit(1)
 
@@ -201,18 +231,58 @@ def one_thread_per_worker() -> None:
     threadpool_limits(limits=1)
 
 
-def _worker_main(conn: Any, parent: int) -> None:
+def worker_context() -> Any:
+    """The multiprocessing context :class:`LocalPool` starts its workers with.
+
+    ``forkserver`` where the platform has it (Linux, macOS): a server process started once per driver,
+    which imports :data:`FORKSERVER_PRELOAD` and forks each worker from itself. A spawned worker instead
+    imports torch anew: ~2.5 s of CPU each on the project's 2-core machine, paid by every ``fsbench
+    run`` and ``fsbench data build`` per worker, and again for every worker replaced after a crash
+    (``python benchmarks/bench_isolation.py --pool-only``). The workers are as isolated as spawned ones
+    (own processes, own address spaces, nothing of the driver's state but what each task is sent), and
+    each starts as a spawned one would: multiprocessing gives it the driver's ``sys.path`` and working
+    directory and imports the driver's ``__main__`` script (as ``__mp_main__``, so functions defined there
+    can be tasks), and :func:`_adopt` gives it the driver's environment as it is when the worker starts
+    (the server's is the driver's as it was when the server started). ``FSBENCH_WORKER_START=spawn``
+    restores spawned workers.
+    """
+    import multiprocessing as mp
+
+    method = os.environ.get(WORKER_START_ENV, "").strip() or (
+        "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn")
+    if method not in ("forkserver", "spawn"):
+        raise FsbenchError(f"{WORKER_START_ENV}={method!r}: expected 'forkserver' or 'spawn'")
+    context = mp.get_context(method)
+    if method == "forkserver":
+        context.set_forkserver_preload(list(FORKSERVER_PRELOAD))
+    return context
+
+
+def _adopt(environ: dict[str, str]) -> None:
+    """Take the driver's environment (a forked worker has the fork server's: the driver's as it was when
+    the server started, without what the driver set since, e.g. ``FSBENCH_HOME`` in a test)."""
+    if dict(os.environ) != environ:
+        os.environ.clear()
+        os.environ.update(environ)
+
+
+def _worker_main(conn: Any, driver: int, environ: dict[str, str]) -> None:
     """A worker's loop: receive ``(fn, args)``, run it, send ``("ok", result)`` or ``("error", text)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole terminal group: the driver decides
+    _adopt(environ)
     one_thread_per_worker()
     if hasattr(os, "setpgrp"):
         os.setpgrp()  # a group of its own, so the driver can kill whatever the task started with it
-    _die_with_parent(parent)
+    _die_with_parent(driver)
     while True:
         try:
             message = conn.recv()
         except (EOFError, OSError):
             return
+        except Exception as exc:  # noqa: BLE001 - a task that does not unpickle here fails alone
+            conn.send(("started", None))
+            conn.send(("error", f"the task could not be unpickled in the worker: {_describe(exc)}"))
+            continue
         if message is None:
             return
         fn, args = message
@@ -230,7 +300,8 @@ def _worker_main(conn: Any, parent: int) -> None:
 class _Worker:
     def __init__(self, context: Any) -> None:
         self.conn, child = context.Pipe()
-        self.process = context.Process(target=_worker_main, args=(child, os.getpid()), name="fsbench-worker")
+        self.process = context.Process(target=_worker_main, args=(child, os.getpid(), dict(os.environ)),
+                                       name="fsbench-worker")
         self.process.start()
         child.close()
         self.task: int | None = None
@@ -276,18 +347,17 @@ def _kill_stray_workers() -> None:
 
 
 class LocalPool:
-    """Spawned worker processes that run tasks one at a time each (see the module docstring).
+    """Worker processes that run tasks one at a time each (see the module docstring), forked from a
+    server that imported torch once, or spawned (:func:`worker_context`).
 
     Use as a context manager; :meth:`map` may be called several times (the runner pretrains and then
-    evaluates with the same workers, so the ~1-2 s start-up of a worker is paid once per run).
+    evaluates with the same workers, so a worker's start-up is paid once per run).
     """
 
     def __init__(self, workers: int = 1, timeout: float | None = None):
-        import multiprocessing as mp
-
         self.size = max(1, workers)
         self.timeout = timeout if timeout and timeout > 0 else None
-        self._context = mp.get_context("spawn")
+        self._context = worker_context()
         self._idle: list[_Worker] = []
 
     def __enter__(self) -> Self:
@@ -382,8 +452,9 @@ class LocalPool:
             exit_ = describe_exit(worker.process.exitcode)
             if not worker.ran:
                 return "died", (f"worker process died ({exit_}) before it began this task, while starting up or "
-                                f"unpickling it (its traceback is on stderr). fsbench's workers are spawned: a script "
-                                f"that starts them must keep its top-level code under `if __name__ == \"__main__\":`")
+                                f"unpickling it (its traceback is on stderr). fsbench's workers import the script that "
+                                f"starts them, as spawned processes do: it must keep its top-level code under "
+                                f"`if __name__ == \"__main__\":`")
             return "died", f"worker process died ({exit_}) while running this task"
         if self.timeout is not None and time.monotonic() - worker.started >= self.timeout:
             return "timeout", f"timed out after {self.timeout:g} s (its worker process was killed)"

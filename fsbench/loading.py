@@ -64,7 +64,7 @@ def load_trajectories(suite: str | Suite, variant: str, root: str | Path | None 
     ``variant`` is a unit key, ``Env/<variant-id>`` (``"Hopper/massinc-200-torsogeom"``) or ``Env/base``
     for the base policy's rollouts. ``root`` is the suite's store root when it is not the data home's.
     Verified against the manifest's sha256; regenerated from the shipped policy first if missing
-    (``progress``: draw the rollout's progress bar) in a spawned worker process, so a script that calls it
+    (``progress``: draw the rollout's progress bar) in a worker process, so a script that calls it
     keeps its top-level code under ``if __name__ == "__main__":``. Returns :class:`~fsbench.trajectories.Trajectories`
     (``obs (N, T, obs_dim)``, ``actions (N, T, act_dim)``, rewards, episode flags, reset seeds).
     """

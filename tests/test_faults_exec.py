@@ -154,6 +154,8 @@ def _task(kind: str, arg: Any = None) -> Any:
         time.sleep(600)
     if kind == "raise":
         raise ValueError("boom")
+    if kind == "env":  # what the worker sees of the driver: an environment variable, its parent, torch loaded
+        return os.environ.get(arg), os.getppid(), "torch" in sys.modules
     if kind == "threads":  # the BLAS / OpenMP pools loaded in this worker, and their sizes
         import numpy  # noqa: F401 - loaded with fsbench already; named so the check cannot pass on an empty list
         from threadpoolctl import threadpool_info
@@ -177,16 +179,42 @@ def test_the_pool_attributes_each_death_and_hang_to_its_own_task() -> None:
                       5: "timed out after 4 s (its worker process was killed)", 6: "ValueError: boom"}
 
 
-def test_a_script_without_a_main_guard_is_told_why_its_workers_die(tmp_path: Path) -> None:
-    """Workers are spawned, so they import the script that started them: one that calls fsbench at its top
-    level (no ``if __name__ == "__main__":``) kills each worker before its task begins. The task's error
-    says so, instead of a bare "died while running this task"."""
+@pytest.mark.parametrize("start", ["forkserver", "spawn"])
+def test_a_script_without_a_main_guard_is_told_why_its_workers_die(tmp_path: Path, start: str) -> None:
+    """Workers import the script that started them (spawned ones, and forked ones as multiprocessing
+    prepares them): one that calls fsbench at its top level (no ``if __name__ == "__main__":``) kills each
+    worker before its task begins. The task's error says so, instead of a bare "died while running this task"."""
     script = tmp_path / "unguarded.py"
     script.write_text("from fsbench.backends import run_local\n"
                       "print('FAILED', run_local(abs, [(-1,)])[1][0])\n")
-    out = subprocess.run([sys.executable, str(script)], check=True, capture_output=True, text=True, timeout=120)
+    out = subprocess.run([sys.executable, str(script)], check=True, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "FSBENCH_WORKER_START": start})
     line = next(x for x in out.stdout.splitlines() if x.startswith("FAILED"))
     assert "before it began this task" in line and 'if __name__ == "__main__":' in line, out.stdout
+
+
+def test_forked_workers_see_the_drivers_environment_as_it_is_now(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Workers fork from a server that imported torch once (``fsbench.backends.worker_context``), and the
+    server is started by the first pool: a second pool's workers still see what the driver set since
+    (an environment variable, as tests set ``FSBENCH_HOME``), have torch loaded before their task, and
+    their parent is the server, not the driver. ``FSBENCH_WORKER_START=spawn`` spawns them instead, and
+    an unknown value is refused by name."""
+    from fsbench.backends import run_local
+    from fsbench.errors import FsbenchError
+
+    monkeypatch.delenv("FSBENCH_WORKER_START", raising=False)
+    first, failed = run_local(_task, [("env", "FSBENCH_TEST_LATER")])
+    assert failed == {} and first[0][0] is None
+    monkeypatch.setenv("FSBENCH_TEST_LATER", "set after the server started")
+    (value, parent, torch_loaded), = run_local(_task, [("env", "FSBENCH_TEST_LATER")])[0]
+    assert value == "set after the server started" and torch_loaded and parent != os.getpid()
+    assert parent == first[0][1]  # the same server forked both pools' workers
+    monkeypatch.setenv("FSBENCH_WORKER_START", "spawn")
+    (value, parent, _), = run_local(_task, [("env", "FSBENCH_TEST_LATER")])[0]
+    assert value == "set after the server started" and parent == os.getpid()
+    monkeypatch.setenv("FSBENCH_WORKER_START", "fork")
+    with pytest.raises(FsbenchError, match="FSBENCH_WORKER_START='fork': expected 'forkserver' or 'spawn'"):
+        run_local(_task, [("ok", 1)])
 
 
 def test_pool_workers_run_one_blas_thread_each() -> None:
