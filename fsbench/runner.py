@@ -63,7 +63,7 @@ from typing import Any
 import numpy as np
 
 from fsbench import __version__, checkpoint, pretrain_cache
-from fsbench.backends import Interrupted
+from fsbench.backends import DEFAULT_TASK_TIMEOUT_S, Interrupted
 from fsbench.cells import (
     DEFAULT_BATCH_BYTES,
     MAX_BATCH_CELLS,
@@ -83,12 +83,6 @@ from fsbench.sandbox import Policy, enforcing, harness_code, plugin_code, policy
 from fsbench.store import POLICY, TRAJECTORIES, Store
 from fsbench.suite import Suite, Unit, get_suite
 from fsbench.tasks import DEFAULT_SHOTS, TaskKey, folds, query_indices, support_indices, task_seed
-
-DEFAULT_TASK_TIMEOUT_S = 3600.0
-"""``fsbench run``'s per-task time limit. The reference methods' slowest task on ``mini`` (Multi-Task's
-pretraining, ~15M samples at ~100k samples/s on one core) takes minutes, so an hour is generous on a
-loaded machine while a hung method still costs at most an hour per task; pass ``--timeout 0`` for
-suites as large as ``imujoco``, whose pretraining on ~100 variants can take hours."""
 
 PREDICT_CHUNK = 16384
 """Query observations per ``predict`` call (bounded memory for 50-shot queries of 50k steps)."""

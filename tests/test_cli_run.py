@@ -16,6 +16,17 @@ from fsbench.results import ResultsStore
 VARIANT = "massinc-200-torsogeom"
 
 
+def test_help_lists_every_command_without_importing_torch() -> None:
+    """``fsbench --help`` imports every command's module for its one-line help; none may import the
+    runner (and torch with it) at module level: that took ~3 s per ``--help`` on the 2-core machine."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from fsbench.cli import main\ntry:\n    main(['--help'])\nexcept SystemExit:\n    pass\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO TORCH')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True).stdout
+    assert "run " in out and "gate " in out and "data " in out, out
+    assert out.strip().endswith("NO TORCH"), out
 
 
 # ------------------------------------------------------------------------------------------ parsing

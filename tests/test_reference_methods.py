@@ -164,9 +164,13 @@ def test_predict_contract_adapt_and_schedule(name, data, base_policy, tmp_path):
 
 
 def test_check_method_passes_for_all_five():
+    """The conformance checks a third party runs (``fsbench.testing.check_method``) pass for every reference
+    method. Four adaptation epochs instead of 20 (the milestones still fall at epochs 2 and 3): the checks
+    are about the protocol (shapes, determinism, no carry-over between tasks), not accuracy, and its eight
+    adaptations at protocol 2's minibatch 8 were most of this test's ~50 s on the 2-core machine."""
     testing = pytest.importorskip("fsbench.testing", reason="fsbench.testing.check_method is not written yet")
     for name, cls in ENTRY_POINTS.items():
-        testing.check_method(cls, config=method_config(cls, SMALL.get(name, {})))
+        testing.check_method(cls, config=method_config(cls, {**SMALL.get(name, {}), "adapt_epochs": 4}))
 
 
 # --- Fine-Tuning, Head Fine-Tuning, Scratch --------------------------------------------------------

@@ -5,12 +5,15 @@ from __future__ import annotations
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
-from fsbench.backends import stop_on_signals
+from fsbench.backends import DEFAULT_TASK_TIMEOUT_S, stop_on_signals
 from fsbench.errors import FsbenchError
-from fsbench.runner import DEFAULT_TASK_TIMEOUT_S, RunInterrupted
+
+if TYPE_CHECKING:  # the runner (and torch with it) is imported when the command runs, not for --help
+    from fsbench.runner import RunInterrupted
 
 MAX_FAILURES_SHOWN = 20
 """Failed cells named one per line at the end of ``fsbench run`` (the rest are counted)."""
@@ -132,7 +135,7 @@ def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | 
     from fsbench.cli.leaderboard import header_lines
     from fsbench.leaderboard import render_markdown
     from fsbench.results import ResultsStore
-    from fsbench.runner import RunConfig, no_methods_message
+    from fsbench.runner import RunConfig, RunInterrupted, no_methods_message
     from fsbench.runner import run as run_grid
 
     names = _csv(methods) or ()
