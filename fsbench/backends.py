@@ -266,9 +266,31 @@ def _adopt(environ: dict[str, str]) -> None:
         os.environ.update(environ)
 
 
+def _release_fork_server() -> None:
+    """Close this forked worker's copy of the driver's end of the fork server's liveness pipe.
+
+    multiprocessing hands every process forked from the server that end (so that it could ask the same
+    server for processes of its own); the server exits when every copy is closed. Kept open here, a
+    worker whose driver was killed (SIGKILL) would keep the server alive, and the server, the parent
+    whose death kills the worker (:func:`_die_with_parent`), would keep it alive: neither would ever end
+    (``tests/test_faults_exec.py``, the SIGKILL stop). A pool this worker starts itself gets a server of
+    its own (multiprocessing starts one when the process has none). No-op in a spawned worker."""
+    try:
+        from multiprocessing import forkserver
+
+        server = forkserver._forkserver  # type: ignore[attr-defined]
+        fd = server._forkserver_alive_fd
+        if fd is not None and server._forkserver_pid is None:  # inherited: not a server this process started
+            server._forkserver_alive_fd = None
+            os.close(fd)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
 def _worker_main(conn: Any, driver: int, environ: dict[str, str]) -> None:
     """A worker's loop: receive ``(fn, args)``, run it, send ``("ok", result)`` or ``("error", text)``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole terminal group: the driver decides
+    _release_fork_server()
     _adopt(environ)
     one_thread_per_worker()
     if hasattr(os, "setpgrp"):
