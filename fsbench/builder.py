@@ -647,7 +647,7 @@ class BuildInterrupted(Interrupted):
     def __init__(self, stopped: Interrupted, store: Store, todo: list[Unit], built: list[str], skipped: list[str]):
         super().__init__(stopped.signal, stopped.running, stopped.queued)
         self.built, self.skipped = built, skipped
-        self.in_progress = {todo[i].key: checkpoint_steps(store, todo[i]) for i in stopped.running}
+        self.in_progress = {todo[i].key: checkpoint_steps(store, todo[i]) for i in stopped.running if todo[i].key not in built}
         self.queued_units = [todo[i].key for i in stopped.queued]
 
 
@@ -712,6 +712,8 @@ def build(suite: Suite, *, backend: str = "local", workers: int = 1, only: str |
                           _poller(store, todo, progress), on_done)
         except KeyboardInterrupt as exc:
             stopped = exc if isinstance(exc, Interrupted) else Interrupted("SIGINT")
+            # A signal can land between a unit's adoption and its entry in ``built``: the store decides.
+            built.update({i: u.key for i, u in enumerate(todo) if i not in built and unit_complete(store, u, verify=False)})
             raise BuildInterrupted(stopped, store, todo, [built[i] for i in sorted(built)], skipped) from exc
     return BuildReport([built[i] for i in sorted(built)], skipped, {todo[i].key: failed[i] for i in sorted(failed)},
                        time.time() - t0)

@@ -570,7 +570,7 @@ class RunInterrupted(Interrupted):
 
     def __init__(self, stopped: Interrupted, state: _RunState):
         super().__init__(stopped.signal, stopped.running, stopped.queued)
-        self.kept_ok, self.kept_error = state.counts["ok"], state.counts["error"]
+        self.kept_ok, self.kept_error = state.kept()
         self.cells, self.skipped = state.cells, state.skipped
         self.results, self.command = state.config.results, state.config.command
 
@@ -583,8 +583,27 @@ class _RunState:
         self.config = config
         self.counts = {"ok": 0, "error": 0}
         self.cells = self.skipped = 0
+        self.run_ids: list[str] = []
         self._stack = contextlib.ExitStack()
         self._map: Any = None
+
+    def kept(self) -> tuple[int, int]:
+        """(ok, error) cells this run recorded, counted in the results store by its run ids.
+
+        Not from :attr:`counts`: a signal can land between a cell's committed write and its count (a
+        stopped run once said "Kept 11" of the 12 cells it had stored), and the store is what a rerun
+        reads. :attr:`counts` only if the store cannot be read."""
+        from fsbench.results import ResultsStore
+
+        if not self.run_ids:
+            return self.counts["ok"], self.counts["error"]
+        try:
+            with ResultsStore(self.config.results, create=False) as store:
+                cells = [c for rid in self.run_ids for c in store.cells(run_id=rid)]
+        except Exception:  # noqa: BLE001 - the message falls back to the driver's own tally
+            return self.counts["ok"], self.counts["error"]
+        ok = sum(c.status == "ok" for c in cells)
+        return ok, len(cells) - ok
 
     def map(self, fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None) -> tuple[list[Any], dict[int, str]]:
         if self._map is None:
@@ -777,6 +796,7 @@ def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
                                                       p.dataset.manifest_hash, p.plugins[name], config.device,
                                                       config.command or " ".join(sys.argv)))
                    for name, d in p.methods.items()}
+        state.run_ids = list(run_ids.values())
         # A cell counts as done when it finished ok on the data its job reads now (cells from before
         # schema 3 have no data hash and count as done, as before), and, if this run measures rewards, has one.
         done = ({name: results.done_data(name, d.config_hash, with_reward=config.episodes > 0) for name, d in p.methods.items()}

@@ -250,6 +250,36 @@ def test_rebuild_repairs_corrupt_units(built_tiny, tmp_path: Path) -> None:
     assert m["training"]["resumed_from"] == [] and m["training"]["total_timesteps"] == 400
 
 
+def test_a_stop_right_after_a_unit_is_stored_lists_it_as_built(built_tiny, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C between a unit's adoption into the store and the driver's note of it: the stop reports
+    the unit as built (not as in progress), as the store holds it and a rerun skips it."""
+    from fsbench.builder import BuildInterrupted
+
+    suite = get_suite("tiny")
+    root = built_tiny.copy(tmp_path / "tiny")
+    store = Store(suite, root)
+    damaged = ["Hopper/jointdec-50-thighjoint", "Hopper/frictiondec-50-footgeom"]
+    for key in damaged:
+        (store.unit_dir(suite.unit(key)) / TRAJECTORIES).unlink()
+    adopted = []
+    original = builder.adopt
+
+    def adopt_then_stop(*args):
+        original(*args)
+        adopted.append(args[1]["unit"])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(builder, "adopt", adopt_then_stop)
+    with pytest.raises(BuildInterrupted) as info:
+        build(suite, workers=1, root=root, progress=False)
+    assert len(adopted) == 1 and info.value.built == adopted and adopted[0] not in info.value.in_progress
+    assert unit_complete(store, suite.unit(adopted[0]))
+    monkeypatch.setattr(builder, "adopt", original)
+    report = build(suite, workers=1, root=root, progress=False)
+    assert report.failed == {} and report.built == [k for k in damaged if k not in adopted]
+
+
 def test_canonical_safetensors_is_stable(tmp_path: Path) -> None:
     from safetensors.torch import load
 

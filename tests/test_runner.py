@@ -342,6 +342,34 @@ def _ok_cells(results: Path) -> int:
         return 0
 
 
+def test_a_stop_right_after_a_cell_is_written_still_counts_it(built_tiny: Any, tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C that lands between a cell's committed write and the driver's tally: the stop's account
+    ("Kept N cell(s) finished by this run") is what the store holds (a loaded machine once printed 11
+    for 12 stored cells)."""
+    from fsbench.runner import RunInterrupted
+
+    written = []
+    original = ResultsStore.record
+
+    def record_then_stop(self: ResultsStore, result: Any) -> None:
+        original(self, result)
+        written.append(result.key)
+        if len(written) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(ResultsStore, "record", record_then_stop)
+    results = tmp_path / "r.sqlite"
+    with pytest.raises(RunInterrupted) as info:
+        run(RunConfig(methods=("scratch",), suite="tiny", shots=(0, 1, 2), seeds=2, envs=("Hopper",),
+                      variants=("massinc-200-torsogeom",), results=results, store_root=str(built_tiny.root),
+                      batch=False), progress=False)
+    with ResultsStore(results, create=False) as store:
+        stored = store.cells()
+    assert len(stored) == 3 and {c.key for c in stored} == set(written)
+    assert (info.value.kept_ok, info.value.kept_error, info.value.cells, info.value.skipped) == (3, 0, 6, 0)
+
+
 def test_killed_run_resumes_without_losing_or_duplicating_cells(built_tiny: Any, tmp_path: Path) -> None:
     results = tmp_path / "resume.sqlite"
     args = run_args(built_tiny.root, results, "spy", ALL_VARIANTS, SHOTS, 2)
