@@ -184,6 +184,14 @@ class FlatAdam(torch.optim.Optimizer):
     def step(self, closure: None = None) -> None:  # type: ignore[override]
         if closure is not None:
             raise ValueError("FlatAdam.step takes no closure")
+        self.update()
+
+    def update(self) -> None:
+        """:meth:`step` without what wraps it: torch's optimizer profiling hook (a ``record_function``
+        per call), the lr scheduler's call tracking and the ``no_grad`` switch, ~90-140 us per step on
+        the slower 2-core machine, 23 % of one Hopper network's Adam step (``python
+        benchmarks/bench_minibatch.py``). For a caller that is under ``no_grad`` already and registers no
+        optimizer hooks (:func:`fit_batch`); the same arithmetic, so the same bits."""
         group = self.param_groups[0]
         lr, (beta1, beta2), eps, wd = group["lr"], group["betas"], group["eps"], group["weight_decay"]
         self.steps += 1
@@ -268,6 +276,7 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     else:  # fit's Adam (torch's default) as one in-place step over the flat buffer, fit's schedule
         opt = FlatAdam(stack.flat, stack.flat_grad, lr=config.lr, weight_decay=config.weight_decay)
         sched = lr_schedule(opt, config)
+    update = opt.update if isinstance(opt, FlatAdam) else opt.step
     gens = [torch.Generator(device="cpu").manual_seed(derive_seed("fit", s)) for s in seeds]
     offsets = (torch.arange(b, device=device) * n).unsqueeze(1)
     bs = config.batch_size
@@ -281,19 +290,20 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     losses = torch.zeros(config.epochs, b, dtype=torch.float64, device=device)
     lrs: list[float] = []
     steps = 0
-    for epoch in range(config.epochs):
-        lrs.append(opt.param_groups[0]["lr"])
-        if n:
-            order = torch.stack([torch.randperm(n, generator=g) for g in gens]).to(device) + offsets
-            torch.index_select(x_all, 0, order.view(-1), out=x_perm.view(b * n, -1))
-            torch.index_select(y_all, 0, order.view(-1), out=y_perm.view(b * n, -1))
-        for x, y, m in batches:
-            ws = spaces.get(m) or spaces.setdefault(m, _Workspace(stack, m, x_all))
-            _step(stack, ws, x, y)
-            losses[epoch].add_(ws.sq.double(), alpha=m)
-            opt.step()
-            steps += 1
-        step_schedule(sched)
+    with torch.no_grad():  # FlatAdam.update runs outside step's no_grad
+        for epoch in range(config.epochs):
+            lrs.append(opt.param_groups[0]["lr"])
+            if n:
+                order = torch.stack([torch.randperm(n, generator=g) for g in gens]).to(device) + offsets
+                torch.index_select(x_all, 0, order.view(-1), out=x_perm.view(b * n, -1))
+                torch.index_select(y_all, 0, order.view(-1), out=y_perm.view(b * n, -1))
+            for x, y, m in batches:
+                ws = spaces.get(m) or spaces.setdefault(m, _Workspace(stack, m, x_all))
+                _step(stack, ws, x, y)
+                losses[epoch].add_(ws.sq.double(), alpha=m)
+                update()
+                steps += 1
+            step_schedule(sched)
     with torch.no_grad():
         stack.write_back(nets)
     per_task = (losses / max(used, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / samples used
