@@ -20,7 +20,14 @@ for _name in BLAS_THREAD_VARIABLES:
 os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
 
 import numpy  # noqa: F401
-import torch  # noqa: F401
+import torch
+
+try:  # the first ``torch.optim`` optimizer a process builds imports TorchDynamo (its ``_disable_dynamo``
+    # wrapper): ~1.8 s on the slower 2-core machine, paid by every worker that adapts or trains
+    # (``python -c "import torch; torch.optim.Adam([torch.zeros(1, requires_grad=True)])"``)
+    import torch._dynamo  # noqa: F401
+except ImportError:  # a torch without it: its optimizers do not import it either
+    pass
 
 try:
     import gymnasium  # noqa: F401

@@ -58,8 +58,9 @@ WORKER_START_ENV = "FSBENCH_WORKER_START"
 """Environment variable choosing how :class:`LocalPool` starts workers: ``forkserver`` (the default where
 the platform has it) or ``spawn``."""
 FORKSERVER_PRELOAD = ("fsbench._preload",)
-"""What the fork server imports once (:mod:`fsbench._preload`: NumPy, torch, Gymnasium, MuJoCo) before it
-forks workers, so a worker starts in milliseconds instead of importing torch again."""
+"""What the fork server imports once (:mod:`fsbench._preload`: NumPy, torch and the TorchDynamo its
+optimizers import, Gymnasium, MuJoCo) before it forks workers, so a worker starts in milliseconds
+instead of importing torch again."""
 
 STOP_GRACE_S = 2.0
 """How long a worker asked to exit (end of a map) may take before it is killed."""

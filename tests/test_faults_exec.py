@@ -155,7 +155,7 @@ def _task(kind: str, arg: Any = None) -> Any:
     if kind == "raise":
         raise ValueError("boom")
     if kind == "env":  # what the worker sees of the driver: an environment variable, its parent, torch loaded
-        return os.environ.get(arg), os.getppid(), "torch" in sys.modules
+        return os.environ.get(arg), os.getppid(), {"torch", "torch._dynamo"} <= set(sys.modules)  # preloaded
     if kind == "threads":  # the BLAS / OpenMP pools loaded in this worker, and their sizes
         import numpy  # noqa: F401 - loaded with fsbench already; named so the check cannot pass on an empty list
         from threadpoolctl import threadpool_info
@@ -196,7 +196,7 @@ def test_a_script_without_a_main_guard_is_told_why_its_workers_die(tmp_path: Pat
 def test_forked_workers_see_the_drivers_environment_as_it_is_now(monkeypatch: pytest.MonkeyPatch) -> None:
     """Workers fork from a server that imported torch once (``fsbench.backends.worker_context``), and the
     server is started by the first pool: a second pool's workers still see what the driver set since
-    (an environment variable, as tests set ``FSBENCH_HOME``), have torch loaded before their task, and
+    (an environment variable, as tests set ``FSBENCH_HOME``), have torch (and TorchDynamo, which torch.optim imports) loaded before their task, and
     their parent is the server, not the driver. ``FSBENCH_WORKER_START=spawn`` spawns them instead, and
     an unknown value is refused by name."""
     from fsbench.backends import run_local
