@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fsbench.cells import adapt_batch_bytes  # noqa: F401 - re-exported: it sized fit_batch's batches here first
 from fsbench.method import Support
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
@@ -436,12 +437,3 @@ def predict_many(methods: Sequence[Any], obs: Sequence[np.ndarray]) -> list[np.n
     return [method.predict(o) for method, o in zip(methods, obs, strict=True)]
 
 
-def adapt_batch_bytes(obs_dim: int, act_dim: int, samples: int, tasks: int, batch_size: int = 256,
-                      hidden: Sequence[int] = (256, 256)) -> int:
-    """Rough peak memory of :func:`fit_batch` for ``tasks`` supports of ``samples`` samples each (float32):
-    the data twice (as given and permuted), six copies of the parameters (values, gradients, Adam's two
-    moments and its two buffers, :class:`FlatAdam`) and the workspace of two minibatch sizes. For sizing batches within a memory budget."""
-    dims = [obs_dim, *hidden, act_dim]
-    params = sum(dims[i] * dims[i + 1] + dims[i + 1] for i in range(len(dims) - 1))
-    per_task = 2 * samples * (obs_dim + act_dim) + 6 * params + 2 * batch_size * 3 * sum(dims[1:])
-    return 4 * tasks * per_task

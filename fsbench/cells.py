@@ -32,7 +32,7 @@ CONTENT_FILES: tuple[str, ...] = ("policy.safetensors", "trajectories.npz", "var
 """The files of a unit the content hash covers: what methods and the evaluation read."""
 
 DEFAULT_BATCH_BYTES = 1 << 30
-"""Memory budget of one batched evaluation task (:func:`fsbench.batched.adapt_batch_bytes` of its cells):
+"""Memory budget of one batched evaluation task (:func:`adapt_batch_bytes` of its cells):
 1 GiB, so two CPU workers stay far below a small machine's memory; ``--batch-memory`` changes it."""
 
 MAX_BATCH_CELLS = 64
@@ -107,6 +107,19 @@ def error_cell(key: CellKey, error: str, run_id: str, config_hash: str | None, s
 # ------------------------------------------------------------------------------------------ batching
 
 
+def adapt_batch_bytes(obs_dim: int, act_dim: int, samples: int, tasks: int, batch_size: int = 256,
+                      hidden: Sequence[int] = (256, 256)) -> int:
+    """Rough peak memory of :func:`fsbench.batched.fit_batch` for ``tasks`` supports of ``samples`` samples
+    each (float32): the data twice (as given and permuted), six copies of the parameters (values,
+    gradients, Adam's two moments and its two buffers, :class:`fsbench.batched.FlatAdam`) and the
+    workspace of two minibatch sizes. For sizing batches within a memory budget; arithmetic only, so
+    the driver plans without importing torch."""
+    dims = [obs_dim, *hidden, act_dim]
+    params = sum(dims[i] * dims[i + 1] + dims[i + 1] for i in range(len(dims) - 1))
+    per_task = 2 * samples * (obs_dim + act_dim) + 6 * params + 2 * batch_size * 3 * sum(dims[1:])
+    return 4 * tasks * per_task
+
+
 def batch_cells(cells: Sequence[CellKey], *, batchable: bool, cell_bytes: Mapping[int, int],
                 budget_bytes: int = DEFAULT_BATCH_BYTES, max_cells: int = MAX_BATCH_CELLS) -> list[tuple[CellKey, ...]]:
     """Split the cells of one pretrained state into worker tasks.
@@ -139,6 +152,7 @@ def batch_cells(cells: Sequence[CellKey], *, batchable: bool, cell_bytes: Mappin
 
 
 __all__ = [
-    "CONTENT_FILES", "DEFAULT_BATCH_BYTES", "MAX_BATCH_CELLS", "DatasetIdentity", "batch_cells", "content_hash",
+    "CONTENT_FILES", "DEFAULT_BATCH_BYTES", "MAX_BATCH_CELLS", "DatasetIdentity", "adapt_batch_bytes", "batch_cells",
+    "content_hash",
     "dataset_identity", "error_cell", "error_text", "units_of",
 ]

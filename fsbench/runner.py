@@ -62,12 +62,13 @@ from typing import Any
 
 import numpy as np
 
-from fsbench import __version__, checkpoint, pretrain_cache
+from fsbench import __version__, pretrain_cache
 from fsbench.backends import DEFAULT_TASK_TIMEOUT_S, Interrupted
 from fsbench.cells import (
     DEFAULT_BATCH_BYTES,
     MAX_BATCH_CELLS,
     DatasetIdentity,
+    adapt_batch_bytes,
     batch_cells,
     dataset_identity,
     error_cell,
@@ -76,7 +77,6 @@ from fsbench.cells import (
 )
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
 from fsbench.paths import data_home
-from fsbench.policy import reproducible_actor
 from fsbench.provenance import git_commit, run_versions, sha256_json, utc_iso
 from fsbench.results import CellKey, CellResult, ResultsStore, RunRecord
 from fsbench.sandbox import Policy, enforcing, harness_code, plugin_code, policy_for
@@ -271,6 +271,8 @@ def pretrain_task(job: PretrainJob, suite_name: str, store_root: str | None, ove
     pretrain_method(method, job, store, device, cache_dir, checkpoints=True)
     pretrain_cache.save(Path(cache_path), method, name=job.method, config_hash=job.config_hash, device=device,
                         overrides=saved_overrides)
+    from fsbench import checkpoint
+
     checkpoint.clear(cache_dir)  # the entry holds the finished state; a checkpoint is for interrupted runs only
     return cache_path
 
@@ -391,6 +393,8 @@ def _load_variant(store: Store, unit: Unit, job: PretrainJob, episodes: int) -> 
     v = _Variant(unit.key, store.load_trajectories(unit), make, obs_space, act_space)
     if episodes > 0:
         seed = reward_seed(suite.name, unit.key, job.seed)
+        from fsbench.policy import reproducible_actor
+
         target = reproducible_actor(store.load_policy(unit))  # as the data were generated: the same bits on every CPU
         _, stats = rollout(make, target, episodes, suite.evaluation.steps, seed, record=False)
         v.target_reward = stats.mean_return
@@ -894,8 +898,6 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
               cache_of: dict[PretrainJob, str], run_ids: dict[str, str], store: Any, progress: bool) -> None:
     """Step 3 of :func:`run`: the cells left, batched into worker tasks (:func:`fsbench.cells.batch_cells`),
     each task's cells stored as soon as it ends (so a killed run keeps every finished task)."""
-    from fsbench.batched import adapt_batch_bytes
-
     total = sum(len(v) for v in todo.values())
     # Enough tasks to keep every worker busy, each within the memory budget.
     max_cells = max(1, min(MAX_BATCH_CELLS, math.ceil(total / max(1, config.workers))))

@@ -29,6 +29,23 @@ def test_help_lists_every_command_without_importing_torch() -> None:
     assert out.strip().endswith("NO TORCH"), out
 
 
+def test_the_run_driver_never_imports_torch(built_tiny: Any, tmp_path: Path) -> None:
+    """``fsbench run`` (pretraining, adaptation, reward episodes) imports torch only in its workers: the
+    driver plans, stores and renders (``import torch`` alone is ~2 s on the 2-core machine, and the
+    workers' fork server has imported it already)."""
+    import subprocess
+    import sys
+
+    args = ["run", "--method", "finetune", "--suite", "tiny", "--variants", "massinc-200-torsogeom", "--shots", "0,1",
+            "--seeds", "1", "--episodes", "1", "--root", str(built_tiny.root), "--results", str(tmp_path / "r.sqlite")]
+    code = (f"import sys; from fsbench.cli import main\nmain({args!r})\n"
+            "print('TORCH' if 'torch' in sys.modules else 'NO TORCH')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                          check=False)
+    assert proc.returncode == 0 and "2 cells ok, 0 failed" in proc.stdout, proc.stderr[-3000:]
+    assert proc.stdout.strip().endswith("NO TORCH"), proc.stdout[-2000:]
+
+
 # ------------------------------------------------------------------------------------------ parsing
 
 
