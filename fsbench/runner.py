@@ -597,8 +597,6 @@ class _RunState:
         Not from :attr:`counts`: a signal can land between a cell's committed write and its count (a
         stopped run once said "Kept 11" of the 12 cells it had stored), and the store is what a rerun
         reads. :attr:`counts` only if the store cannot be read."""
-        from fsbench.results import ResultsStore
-
         if not self.run_ids:
             return self.counts["ok"], self.counts["error"]
         try:
