@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from fsbench.cells import adapt_batch_bytes  # noqa: F401 - re-exported: it sized fit_batch's batches here first
 from fsbench.method import Support
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
@@ -291,7 +290,7 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
     losses = torch.zeros(config.epochs, b, dtype=torch.float64, device=device)
     lrs: list[float] = []
     steps = 0
-    with torch.no_grad():  # FlatAdam.update runs outside step's no_grad
+    with torch.no_grad():  # FlatAdam.update runs outside step's no_grad; write_back copies in place
         for epoch in range(config.epochs):
             lrs.append(opt.param_groups[0]["lr"])
             if n:
@@ -305,7 +304,6 @@ def _fit_group(nets: list[PolicyNetwork], xs: list[torch.Tensor], ys: list[torch
                 update()
                 steps += 1
             step_schedule(sched)
-    with torch.no_grad():
         stack.write_back(nets)
     per_task = (losses / max(used, 1)).T.tolist()  # fit's per-epoch mean: sum over steps of mean * size, / samples used
     for net in nets:

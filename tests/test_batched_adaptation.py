@@ -21,7 +21,8 @@ import pytest
 import torch
 from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch
 
-from fsbench.batched import FlatAdam, adapt_batch_bytes, adapt_many, batch_adaptable, fit_batch, predict_many
+from fsbench.batched import FlatAdam, adapt_many, batch_adaptable, fit_batch, predict_many
+from fsbench.cells import adapt_batch_bytes
 from fsbench.method import BatchAdaptable, PretrainContext, Support, TrainingTask, method_config
 from fsbench.policy import PolicyNetwork
 from fsbench.training import BCConfig, fit, lr_schedule
