@@ -152,7 +152,12 @@ FLAT_ADAM_CHUNK = 1 << 19
 """Elements per slice that :class:`FlatAdam` runs its eight kernels over before moving to the next: its
 six arrays of a slice (12 MiB) stay in the last-level cache between kernels. Measured 2026-12-22 (one
 thread, the other core busy, 32 MiB L3): 2.0-2.9 ns per weight and step from 8 to 64 stacked Hopper
-networks, against 2.0-3.8 for one pass over the whole buffer and 2.4-3.8 for 64k-element slices."""
+networks, against 2.0-3.8 for one pass over the whole buffer and 2.4-3.8 for 64k-element slices.
+On a CPU whose last-level cache (8 MiB) is smaller than a slice's arrays, smaller slices did not help
+either (2026-12-24, one thread, a whole minibatch-8 step of 4-16 Hopper networks with 32k-512k slices:
+0.78-1.36 ms per network and step with no order by slice size, run-to-run noise larger than any trend):
+per-kernel dispatch (~10 us here) eats what the cache saves, and ``sqrt`` and the divisions are bound
+by arithmetic (~1 ns per element each on that core), not by memory."""
 
 
 class FlatAdam(torch.optim.Optimizer):
