@@ -269,7 +269,7 @@ def test_the_committed_cap_check_pairs_the_grids_own_cells_and_curves():
         grid = {(r["env"], r["variant"], int(r["seed"]), int(r["shots"])): float(r["query_loss"])
                 for r in csv.DictReader(f) if r["method"] == "maml"}
     committed = {(c["env"], c["fold"], c["seed"]): c for c in json.loads((grid_dir / "maml_curves.json").read_text())}
-    assert {(r["env"], r["fold"]) for r in runs} == {("Hopper", "mass"), ("HalfCheetah", "joint")}
+    assert {(r["env"], r["fold"]) for r in runs} == {("Hopper", "mass"), ("HalfCheetah", "joint"), ("Walker2d", "mass")}
     for run in runs:
         assert run["grid_steps"] < run["steps"] < run["cap"] and run["best_step"] <= run["steps"]  # plateaued
         assert [c["shots"] for c in run["cells"]] == [0, 1, 10, 25, 50]
