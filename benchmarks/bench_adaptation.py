@@ -21,7 +21,8 @@ threads, can collapse (threads wait for preempted peers), which the 1-thread row
 
 ``--batched B1,B2,...`` adds the batched path (:func:`fsbench.batched.adapt_many` on B deep copies
 of Fine-Tuning, B supports of K shots each; bitwise the one-task result), with torch's default Adam
-(the protocol's) and with its fused Adam kernel (``adapt_fused_adam=true``: faster, float-close but
+(the protocol's; run by ``FlatAdam``'s one-pass kernel where it loads, and again with torch's eight kernels,
+"torch kernels": the same bits) and with its fused Adam kernel (``adapt_fused_adam=true``: faster, float-close but
 not bitwise), next to the one-task path (default Adam), all at 1 thread. Those rows report CPU time (``time.process_time``) as
 well as wall time, against a peak also measured in CPU time right before each row: on a machine
 whose cores are shared, wall time counts other processes' time slices, CPU time does not.
@@ -146,6 +147,20 @@ def main() -> None:
                          flops["finetune"], max(args.repeats, 1), args.device, mb)
 
 
+def without_kernel(fn: Callable[[], object]) -> object:
+    """``fn()`` with :class:`fsbench.batched.FlatAdam`'s one-pass kernel switched off (torch's eight kernels;
+    the same bits, ``fsbench.adam_kernel``)."""
+    before = os.environ.get("FSBENCH_NATIVE_ADAM")
+    os.environ["FSBENCH_NATIVE_ADAM"] = "0"
+    try:
+        return fn()
+    finally:
+        if before is None:
+            del os.environ["FSBENCH_NATIVE_ADAM"]
+        else:
+            os.environ["FSBENCH_NATIVE_ADAM"] = before
+
+
 def batched_mode(method: FineTuning, fused: FineTuning, env: gym.Env, shots: list[int], sizes: list[int], epochs: int,
                  flops: int, repeats: int, device: str, minibatch: int = 256) -> None:
     """Samples/s and % of peak of the batched path (B tasks at once) and the one-task path, side by side,
@@ -159,6 +174,10 @@ def batched_mode(method: FineTuning, fused: FineTuning, env: gym.Env, shots: lis
     now = clock(device)
     print(f"\nbatched mode: Fine-Tuning, {epochs} epochs, minibatch {minibatch}, 1 thread; "
           f"{'wall' if gpu else 'CPU'} time, best of {repeats}; peak re-measured before each row")
+    from fsbench import adam_kernel
+
+    adam_kernel.load()
+    print(f"FlatAdam's one-pass kernel: {adam_kernel.reason()}")
     print(f"{'K':>3} {'path':<22} {'B':>3} {'wall s':>8} {'samples/s':>11} {'GFLOP/s':>8} {'% peak':>7} {'speed-up':>8}")
     for k in shots:
         supports = [Support(fake_trajectories(k, obs_dim, act_dim, seed=1000 * k + i), env.observation_space,  # type: ignore[arg-type]
@@ -169,6 +188,9 @@ def batched_mode(method: FineTuning, fused: FineTuning, env: gym.Env, shots: lis
         for b in sizes:
             rows.append(("batched (adapt_many)", b,
                          lambda b=b, ss=supports: adapt_many([copy.deepcopy(method) for _ in range(b)], ss[:b])))
+            rows.append(("batched, torch kernels", b,
+                         lambda b=b, ss=supports: without_kernel(
+                             lambda: adapt_many([copy.deepcopy(method) for _ in range(b)], ss[:b]))))
             rows.append(("batched, fused Adam", b,
                          lambda b=b, ss=supports: adapt_many([copy.deepcopy(fused) for _ in range(b)], ss[:b])))
         for name, b, fn in rows:

@@ -5,21 +5,23 @@
 
 One thread, CPU time. For ``B`` stacked Hopper-sized networks (``W`` = 69,120 weights each) and minibatch
 ``m`` it times the parts of one step of :func:`fsbench.batched.fit_batch` separately: the forward and
-hand-written backward (``6 m W`` FLOPs per task), :class:`fsbench.batched.FlatAdam` (the default Adam
-since this benchmark was written), torch's single-tensor Adam over 64k-element slices of the flat buffer
-(the engine before it; the same bits) and torch's fused Adam as the engine runs it with
-``adapt_fused_adam=true`` (over each task's tensors, :meth:`fsbench.batched.StackedPolicy.task_parameters`:
-bitwise the one-task fused path, but another rounding than the default Adam, so not the default). It also measures the memory bandwidth of an
-elementwise kernel at the buffer's size (``add(a, b, out=c)``, three arrays) and prints the roofline:
+hand-written backward (``6 m W`` FLOPs per task) and four Adams over the same buffer:
+:class:`fsbench.batched.FlatAdam` with its one-pass kernel (:mod:`fsbench.adam_kernel`, the default where
+it loads), ``FlatAdam`` with torch's eight kernels (``native=False``; the same bits), torch's single-tensor
+Adam over 64k-element slices (the engine before ``FlatAdam``; the same bits) and torch's fused Adam as the
+engine runs it with ``adapt_fused_adam=true`` (over each task's tensors: bitwise the one-task fused path,
+but another rounding than the default Adam). It also measures the memory bandwidth of an elementwise
+kernel at the buffer's size (``add(a, b, out=c)``, three arrays) and prints two rooflines:
 
 - the matmuls' time at the measured matmul peak (``benchmarks/peak.py``);
-- Adam's floor: torch's default Adam is eight elementwise kernels, 21 array passes of 4 bytes per weight
+- Adam's floor as torch's kernels run it: eight elementwise kernels, 21 array passes of 4 bytes per weight
   per step (``add`` 3, ``lerp_`` 3, ``mul_`` 2, ``addcmul_`` 3, ``sqrt`` 2, ``div_`` 2, ``add_`` 2,
-  ``addcdiv_`` 4), at the measured bandwidth;
-- the ceiling ``matmul / (matmul + Adam floor)``: the % of peak no implementation of that Adam can beat.
+  ``addcdiv_`` 4), and as one pass runs it: 7 (parameter, gradient and two moments read, three written),
+  at the measured bandwidth;
+- the ceilings ``matmul / (matmul + Adam floor)``: the % of peak that Adam's traffic leaves.
 
-The arithmetic per weight grows with ``m`` (``6 m`` FLOPs) while Adam's traffic does not (84 bytes), so at
-protocol 2's minibatch 8 the step is memory-bound and the 70 %-of-peak goal of issue #16 (set at batch
+The arithmetic per weight grows with ``m`` (``6 m`` FLOPs) while Adam's traffic does not (84 or 28 bytes), so
+at protocol 2's minibatch 8 the step is memory-bound and the 70 %-of-peak goal of issue #16 (set at batch
 256) is out of reach by construction; the figures say by how much.
 """
 
@@ -33,11 +35,14 @@ from collections.abc import Callable
 import torch
 from peak import matmul_peak
 
+from fsbench import adam_kernel
 from fsbench.batched import ADAM_CHUNK, FlatAdam, StackedPolicy, _step, _Workspace
 from fsbench.policy import PolicyNetwork
 
 ADAM_PASSES = 21
 """Array passes (4 bytes per weight each) of one step of torch's default Adam with weight decay."""
+ONE_PASS = 7
+"""The same Adam as :mod:`fsbench.adam_kernel` runs it: parameter, gradient and two moments read, three written."""
 
 
 def per_call(fn: Callable[[], object], repeats: int) -> float:
@@ -71,17 +76,21 @@ def main() -> None:
     peak = matmul_peak()
     print(f"Hopper networks ({obs_dim} obs, {act_dim} actions, hidden 256, 256); 1 thread, CPU time; load average "
           f"{os.getloadavg()[0]:.1f}; float32 matmul peak {peak:.1f} GFLOP/s")
-    print(f"{'B':>3s} {'m':>4s} {'fwd+bwd':>9s} {'FlatAdam':>9s} {'Adam old':>9s} {'fused':>9s} {'GB/s':>6s} "
-          f"{'% peak':>7s} {'ceiling':>8s} {'Adam share':>10s} {'step vs old':>11s} {'fused step':>10s}")
+    adam_kernel.load()
+    print(f"FlatAdam's one-pass kernel: {adam_kernel.reason()}")
+    print(f"{'B':>3s} {'m':>4s} {'fwd+bwd':>9s} {'1-pass':>9s} {'FlatAdam':>9s} {'Adam old':>9s} {'fused':>9s} "
+          f"{'GB/s':>6s} {'% peak':>7s} {'ceil 21':>8s} {'ceil 7':>7s} {'Adam share':>10s} {'vs FlatAdam':>11s} "
+          f"{'vs old':>7s} {'fused step':>10s}")
     for b in (int(t) for t in args.tasks.split(",")):
         nets = [PolicyNetwork(obs_dim, act_dim) for _ in range(b)]
         stack = StackedPolicy(nets, {(i, k) for i in range(3) for k in ("weight", "bias")})
         weights = stack.flat.numel() // b
         stack.flat_grad.normal_(std=1e-3)
-        flat = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4)
+        one_pass = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4)
+        flat = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4, native=False)
         old = torch.optim.Adam(stack.parameters(ADAM_CHUNK), lr=1e-3, weight_decay=1e-4)
         fused = torch.optim.Adam(stack.task_parameters(), lr=1e-3, weight_decay=1e-4, fused=True)
-        t_flat, t_old, t_fused = (per_call(o.step, args.repeats) for o in (flat, old, fused))
+        t_one, t_flat, t_old, t_fused = (per_call(o.step, args.repeats) for o in (one_pass, flat, old, fused))
         gbs = bandwidth(stack.flat.numel(), args.repeats)
         for m in (int(v) for v in args.minibatches.split(",")):
             x, y = torch.randn(b, m, obs_dim), torch.rand(b, m, act_dim) * 2 - 1
@@ -89,15 +98,19 @@ def main() -> None:
             t_step = per_call(lambda: _step(stack, ws, x, y), args.repeats)  # noqa: B023 (called here)
             flops = 6 * m * weights * b
             t_mm = flops / (peak * 1e9)
-            t_floor = ADAM_PASSES * 4 * weights * b / (gbs * 1e9)
-            print(f"{b:3d} {m:4d} {1e6 * t_step:7.0f}us {1e6 * t_flat:7.0f}us {1e6 * t_old:7.0f}us {1e6 * t_fused:7.0f}us "
-                  f"{gbs:6.1f} {100 * t_mm / (t_step + t_flat):6.1f}% {100 * t_mm / (t_mm + t_floor):7.1f}% "
-                  f"{100 * t_flat / (t_step + t_flat):9.0f}% {(t_step + t_old) / (t_step + t_flat):10.2f}x "
-                  f"{(t_step + t_flat) / (t_step + t_fused):9.2f}x")
-    print("% peak: the step's matmul FLOPs (6 m W per task) / (fwd+bwd + FlatAdam) / peak; ceiling: matmul time at "
-          f"peak / (that + {ADAM_PASSES} x 4 bytes per weight at the GB/s column); Adam old: torch's Adam over "
+            ceilings = [t_mm / (t_mm + passes * 4 * weights * b / (gbs * 1e9)) for passes in (ADAM_PASSES, ONE_PASS)]
+            print(f"{b:3d} {m:4d} {1e6 * t_step:7.0f}us {1e6 * t_one:7.0f}us {1e6 * t_flat:7.0f}us {1e6 * t_old:7.0f}us "
+                  f"{1e6 * t_fused:7.0f}us {gbs:6.1f} {100 * t_mm / (t_step + t_one):6.1f}% {100 * ceilings[0]:7.1f}% "
+                  f"{100 * ceilings[1]:6.1f}% {100 * t_one / (t_step + t_one):9.0f}% "
+                  f"{(t_step + t_flat) / (t_step + t_one):10.2f}x {(t_step + t_old) / (t_step + t_one):6.2f}x "
+                  f"{(t_step + t_one) / (t_step + t_fused):9.2f}x")
+    print("1-pass: FlatAdam with its one-pass kernel (fsbench.adam_kernel; the default where it loads; the same bits); "
+          "FlatAdam: the same with torch's eight kernels (native=False); Adam old: torch's Adam over "
           f"{ADAM_CHUNK}-element slices, the engine's Adam before FlatAdam (same bits); fused: torch's fused Adam over "
-          "each task's tensors; fused step: a whole step with it against one with FlatAdam (other bits).")
+          "each task's tensors (other bits). % peak: the step's matmul FLOPs (6 m W per task) / (fwd+bwd + 1-pass) / "
+          f"peak; ceil 21 / ceil 7: matmul time at peak / (that + {ADAM_PASSES} or {ONE_PASS} x 4 bytes per weight at "
+          "the GB/s column), torch's kernels' traffic and the one pass's; vs FlatAdam, vs old: a whole step with "
+          "1-pass against one with those; fused step: a whole step with 1-pass against one with fused.")
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from fsbench import adam_kernel
 from fsbench.method import Support
 from fsbench.policy import PolicyNetwork
 from fsbench.seeding import derive_seed
@@ -174,16 +175,28 @@ class FlatAdam(torch.optim.Optimizer):
     tensors (``tests/test_batched_adaptation.py::test_flat_adam_is_torch_adam``). The lr is read from
     ``param_groups`` every step, so torch's lr schedulers drive it as they drive ``Adam``. The moments
     live in the object, not in ``state``, so ``state_dict`` does not checkpoint them (a fit is never resumed).
+
+    Where it can, it runs all eight kernels' arithmetic as one pass of :mod:`fsbench.adam_kernel` (checked
+    bit for bit against these kernels when loaded; ``native=False`` keeps torch's kernels, ``native=None``
+    uses the kernel when :func:`fsbench.adam_kernel.load` offers one and the buffers suit it).
     """
 
     def __init__(self, flat: torch.Tensor, grad: torch.Tensor, lr: float, weight_decay: float = 0.0,
-                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, chunk: int = FLAT_ADAM_CHUNK):
+                 betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8, chunk: int = FLAT_ADAM_CHUNK,
+                 native: bool | None = None):
         leaf = flat.detach().requires_grad_()
         leaf.grad = grad
         super().__init__([leaf], {"lr": lr, "betas": betas, "eps": eps, "weight_decay": weight_decay})
         self.steps = 0
-        state = [flat, grad, torch.zeros_like(flat), torch.zeros_like(flat), torch.empty_like(flat), torch.empty_like(flat)]
-        self._slices = [tuple(t[start:start + chunk] for t in state) for start in range(0, flat.numel(), chunk)]
+        self._moments = (torch.zeros_like(flat), torch.zeros_like(flat))
+        self.kernel = adam_kernel.load() if native is not False and adam_kernel.usable(flat, grad) else None
+        if native and self.kernel is None:
+            raise RuntimeError(f"FlatAdam(native=True): no one-pass Adam kernel here ({adam_kernel.reason()})")
+        self._flat, self._grad = flat, grad
+        self._slices = []
+        if self.kernel is None:
+            state = [flat, grad, *self._moments, torch.empty_like(flat), torch.empty_like(flat)]
+            self._slices = [tuple(t[start:start + chunk] for t in state) for start in range(0, flat.numel(), chunk)]
 
     @torch.no_grad()
     def step(self, closure: None = None) -> None:  # type: ignore[override]
@@ -200,6 +213,10 @@ class FlatAdam(torch.optim.Optimizer):
         group = self.param_groups[0]
         lr, (beta1, beta2), eps, wd = group["lr"], group["betas"], group["eps"], group["weight_decay"]
         self.steps += 1
+        if self.kernel is not None:
+            self.kernel.step(self._flat, self._grad, *self._moments, lr=lr, betas=(beta1, beta2), eps=eps,
+                             weight_decay=wd, step=self.steps)
+            return
         step = float(self.steps)  # torch keeps a float32 step tensor and reads it back as a float
         bias_correction1 = 1 - beta1 ** step
         bias_correction2_sqrt = (1 - beta2 ** step) ** 0.5

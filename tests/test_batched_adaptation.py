@@ -21,6 +21,7 @@ import pytest
 import torch
 from fsbench_methods import MAML, FineTuning, HeadFineTuning, MultiTask, Scratch
 
+from fsbench import adam_kernel
 from fsbench.batched import FlatAdam, adapt_many, batch_adaptable, fit_batch, predict_many
 from fsbench.cells import adapt_batch_bytes
 from fsbench.method import BatchAdaptable, PretrainContext, Support, TrainingTask, method_config
@@ -204,10 +205,12 @@ def test_fused_adam_over_flat_slices_is_not_bitwise():
     assert not torch.equal(sliced.flat, per_task.flat)
 
 
+@pytest.mark.parametrize("native", [False, None])
 @pytest.mark.parametrize("weight_decay", [0.0, 1e-4])
-def test_flat_adam_is_torch_adam(weight_decay):
+def test_flat_adam_is_torch_adam(weight_decay, native):
     """FlatAdam over one flat buffer gives torch's default Adam's bits on the tensors it stands for,
-    through an lr schedule's drops (lr read from param_groups), with and without weight decay."""
+    through an lr schedule's drops (lr read from param_groups), with and without weight decay, with
+    torch's kernels (``native=False``) and with the one-pass kernel where this machine has it."""
     g = torch.Generator().manual_seed(0)
     shapes = [(256, 11), (256,), (256, 256), (256,), (3, 256), (3,)]
     tensors = [torch.randn(s, generator=g) for s in shapes]
@@ -216,7 +219,8 @@ def test_flat_adam_is_torch_adam(weight_decay):
     grad = torch.zeros_like(flat)
     config = BCConfig(epochs=6, lr=3e-3, weight_decay=weight_decay, milestones=(0.5, 0.75))
     opt_ref = torch.optim.Adam(ref, lr=config.lr, weight_decay=weight_decay)
-    opt = FlatAdam(flat, grad, lr=config.lr, weight_decay=weight_decay)
+    opt = FlatAdam(flat, grad, lr=config.lr, weight_decay=weight_decay, native=native)
+    assert (opt.kernel is None) == (native is False or adam_kernel.load() is None)
     sched_ref, sched = lr_schedule(opt_ref, config), lr_schedule(opt, config)
     for epoch in range(config.epochs):
         for _ in range(5):

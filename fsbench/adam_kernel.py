@@ -1,0 +1,211 @@
+"""torch's default Adam step in one pass over memory, bit for bit: the kernel under :class:`~fsbench.batched.FlatAdam`.
+
+Why: at protocol 2's adaptation minibatch (8 samples) Adam is about half of a batched step, and torch's
+default (single-tensor) Adam is eight elementwise kernels, 21 array passes of 4 bytes per weight
+(``benchmarks/bench_minibatch.py``). Its fused kernels (``fused=True``) are one pass but another rounding,
+so they would change every stored number. This module computes the *same* per-element arithmetic as
+the eight kernels in one pass (7 array passes, no temporaries), so the bits are the default Adam's and
+the reference leaderboard stays what it is.
+
+What torch 2.x computes per element on the CPU, read off its kernels and checked here (every Python
+scalar is first rounded to float32, as torch rounds a scalar for a float32 tensor):
+
+- ``d = grad.add(param, alpha=wd)``: ``fma(param, wd, grad)`` (the vectorised kernel's ``fmadd``);
+- ``exp_avg.lerp_(d, w)``, ``w = 1 - beta1``: ``fma(w, d - m, m)`` for ``|w| < 0.5``, else
+  ``fma(w - 1, d - m, d)``;
+- ``exp_avg_sq.mul_(beta2).addcmul_(d, d, value=c)``: ``fma(c * d, d, v * beta2)``;
+- ``exp_avg_sq.sqrt()``: MKL's VML square root (high-accuracy mode) where torch is built with MKL --
+  not IEEE's correctly rounded ``sqrt``: the two differ in the last bit for ~16 % of elements, so the
+  kernel calls the very function torch calls (``VMSSQRT_`` from ``libtorch_cpu``); IEEE ``sqrtf``
+  otherwise;
+- ``(root / bias_correction2_sqrt).add_(eps)`` and ``param.addcdiv_(m, denom, value=-s)``: IEEE division,
+  ``param + (-s * m) / denom``.
+
+The formulas are not trusted, they are checked: :func:`load` compiles the C source beside this file
+(``adam_kernel.c``, ``-O3 -march=native -ffp-contract=off``) with the machine's C compiler, then steps a
+random probe (several blocks and a ragged tail, magnitudes from 1e-30 to 10, exact zeros, with and
+without weight decay, both ``lerp`` formulas, an lr change) with the kernel and with torch's kernels, and
+uses the kernel only if every parameter and moment agrees bit for bit. Otherwise -- another torch build
+or CPU whose kernels round otherwise, no C compiler, no MKL symbol -- it returns ``None`` and
+:class:`~fsbench.batched.FlatAdam` runs torch's kernels: the same bits, slower. ``load.reason()`` says
+which happened.
+
+Nothing is cached: each process compiles its own copy into a temporary directory that is deleted once
+the library is loaded (~0.1-0.3 s), so no code written earlier or elsewhere is ever loaded.
+``FSBENCH_NATIVE_ADAM=0`` turns the kernel off (read whenever a :class:`~fsbench.batched.FlatAdam` is made);
+``CC`` picks the compiler (default ``cc``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import glob
+import os
+import shutil
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("adam_kernel.c")
+"""The kernel's C source, shipped with the package."""
+
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math", "-shared", "-fPIC")
+"""``-ffp-contract=off``: no fused multiply-add the source does not write (torch's own kernels decide where
+those are); ``-fno-math-errno`` lets ``sqrtf`` vectorise (it sets no ``errno`` then, nothing else changes)."""
+
+VML_MODE = 0x2 | 0x140000 | 0x100
+"""The mode torch passes to MKL's VML functions: ``VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE``."""
+
+_FLOAT_P = ctypes.POINTER(ctypes.c_float)
+
+
+@dataclass(frozen=True)
+class AdamKernel:
+    """The loaded kernel and the square root it was checked with (``"mkl"`` or ``"ieee"``)."""
+
+    function: ctypes._CFuncPtr  # type: ignore[name-defined]
+    sqrt: str
+    _vml_sqrt: int | None
+
+    def step(self, param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+             lr: float, betas: tuple[float, float], eps: float, weight_decay: float, step: int) -> None:
+        """One Adam step (torch's ``_single_tensor_adam``, step count ``step`` >= 1) on contiguous float32
+        CPU tensors of equal size, in place; the scalars as torch derives them from a float step count."""
+        beta1, beta2 = betas
+        bias_correction1 = 1 - beta1 ** float(step)
+        bias_correction2_sqrt = (1 - beta2 ** float(step)) ** 0.5
+        self.function(_ptr(param), _ptr(grad), _ptr(exp_avg), _ptr(exp_avg_sq), param.numel(),
+                      weight_decay, 1 - beta1, beta2, 1 - beta2, bias_correction2_sqrt, eps,
+                      -(lr / bias_correction1), self._vml_sqrt, VML_MODE)
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """Whether the kernel can step these tensors: contiguous float32 on the CPU, all of one size."""
+    first = tensors[0]
+    return all(t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous()
+               and t.numel() == first.numel() for t in tensors)
+
+
+def _ptr(t: torch.Tensor) -> ctypes.c_void_p:
+    return ctypes.c_void_p(t.data_ptr())
+
+
+def _torch_step(param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+                lr: float, betas: tuple[float, float], eps: float, weight_decay: float, step: int) -> None:
+    """torch's single-tensor Adam step, kernel by kernel, as ``torch.optim.Adam`` runs it (the reference)."""
+    beta1, beta2 = betas
+    bias_correction1 = 1 - beta1 ** float(step)
+    bias_correction2_sqrt = (1 - beta2 ** float(step)) ** 0.5
+    if weight_decay != 0:
+        grad = grad.add(param, alpha=weight_decay)
+    exp_avg.lerp_(grad, 1 - beta1)
+    exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1 - beta2)
+    denom = (exp_avg_sq.sqrt() / bias_correction2_sqrt).add_(eps)
+    param.addcdiv_(exp_avg, denom, value=-(lr / bias_correction1))
+
+
+def _probe(n: int, seed: int) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Parameters and a few steps' gradients spanning the magnitudes Adam meets (tiny to large, zeros)."""
+    g = torch.Generator().manual_seed(seed)
+    scale = torch.pow(10.0, torch.randint(-30, 2, (n,), generator=g).float())
+    param = torch.randn(n, generator=g) * torch.pow(10.0, torch.randint(-6, 1, (n,), generator=g).float())
+    param[::97] = 0.0
+    grads = []
+    for _ in range(6):
+        gr = torch.randn(n, generator=g) * scale
+        gr[::89] = 0.0
+        grads.append(gr)
+    return param, grads
+
+
+def self_check(kernel: AdamKernel, n: int = 3 * 2048 + 37) -> bool:
+    """Whether ``kernel`` reproduces :func:`_torch_step` bit for bit on a probe of ``n`` elements (parameters
+    and both moments, after every step), over weight decays, both ``lerp`` formulas and an lr change."""
+    for seed, (betas, weight_decay) in enumerate([((0.9, 0.999), 1e-5), ((0.9, 0.999), 0.0), ((0.3, 0.99), 1e-2)]):
+        param, grads = _probe(n, seed)
+        ours = [param.clone(), torch.empty(n), torch.zeros(n), torch.zeros(n)]
+        ref = [param.clone(), torch.empty(n), torch.zeros(n), torch.zeros(n)]
+        for step, grad in enumerate(grads, start=1):
+            lr = 1e-3 if step < 4 else 5e-4
+            ours[1].copy_(grad)
+            ref[1].copy_(grad)
+            kernel.step(ours[0], ours[1], ours[2], ours[3], lr, betas, 1e-8, weight_decay, step)
+            _torch_step(ref[0], ref[1], ref[2], ref[3], lr, betas, 1e-8, weight_decay, step)
+            if not all(torch.equal(a, b) for a, b in zip(ours, ref, strict=True)):
+                return False
+    return True
+
+
+def _mkl_sqrt() -> int | None:
+    """The address of MKL's ``VMSSQRT_`` inside the loaded ``libtorch_cpu`` (None without MKL)."""
+    if not torch.backends.mkl.is_available():
+        return None
+    for path in sorted(glob.glob(os.path.join(os.path.dirname(torch.__file__), "lib", "libtorch_cpu.*"))):
+        try:
+            address = ctypes.cast(ctypes.CDLL(path).VMSSQRT_, ctypes.c_void_p).value
+        except (OSError, AttributeError):
+            continue
+        if address:
+            return address
+    return None
+
+
+def _compile() -> ctypes.CDLL:
+    """Compile :data:`SOURCE` in a fresh temporary directory, load it, and delete the directory."""
+    compiler = os.environ.get("CC", "cc")
+    build = tempfile.mkdtemp(prefix="fsbench-adam-")
+    try:
+        library = os.path.join(build, "adam_kernel.so")
+        done = subprocess.run([compiler, *CFLAGS, str(SOURCE), "-o", library, "-lm"],
+                              check=False, capture_output=True, text=True, timeout=120)
+        if done.returncode != 0:
+            raise OSError(f"{compiler} failed: {done.stderr.strip()[-500:]}")
+        return ctypes.CDLL(library)
+    finally:
+        shutil.rmtree(build, ignore_errors=True)
+
+
+_REASON = ["not loaded yet"]
+
+
+def load() -> AdamKernel | None:
+    """The checked kernel, or None: when ``FSBENCH_NATIVE_ADAM=0`` (read at every call, so a process can
+    switch it) or when :func:`compiled` has none (then :func:`reason` says why)."""
+    if os.environ.get("FSBENCH_NATIVE_ADAM", "1") == "0":
+        return None
+    return compiled()
+
+
+@functools.cache
+def compiled() -> AdamKernel | None:
+    """The kernel, compiled and checked once per process, or None (then :func:`reason` says why)."""
+    try:
+        function = _compile().fsbench_adam_step
+    except (OSError, subprocess.SubprocessError) as exc:
+        _REASON[0] = f"no kernel: {exc}"
+        return None
+    function.restype = None
+    function.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t] + [ctypes.c_float] * 7 + [ctypes.c_void_p,
+                                                                                               ctypes.c_longlong]
+    tried = []
+    for name, address in (("mkl", _mkl_sqrt()), ("ieee", None)):
+        if name == "mkl" and address is None:
+            continue
+        kernel = AdamKernel(function, name, address)
+        if self_check(kernel):
+            _REASON[0] = f"on: one pass, {name} square root, bitwise torch's Adam on the probe"
+            return kernel
+        tried.append(name)
+    _REASON[0] = f"off: torch's kernels round otherwise here (tried the {' and '.join(tried)} square root)"
+    return None
+
+
+def reason() -> str:
+    """Why :func:`load` returns what it does now (``"not loaded yet"`` before the first call)."""
+    if os.environ.get("FSBENCH_NATIVE_ADAM", "1") == "0":
+        return "off: FSBENCH_NATIVE_ADAM=0"
+    return _REASON[0]

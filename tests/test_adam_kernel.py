@@ -1,0 +1,93 @@
+"""The one-pass Adam kernel (fsbench.adam_kernel) is torch's default Adam bit for bit, or it is not used.
+
+On the platform CI runs on (Linux x86-64, torch built with MKL, a C compiler) the kernel must load, so
+these tests fail if it silently stops being used; elsewhere they check that it falls back cleanly.
+"""
+
+from __future__ import annotations
+
+import platform
+import shutil
+
+import pytest
+import torch
+
+from fsbench import adam_kernel
+from fsbench.batched import FlatAdam
+
+EXPECTED = platform.system() == "Linux" and platform.machine() == "x86_64" and torch.backends.mkl.is_available() \
+    and shutil.which("cc") is not None
+"""Where the kernel is expected to pass its self-check (this project's CI machines)."""
+
+
+def test_the_kernel_loads_where_expected():
+    kernel = adam_kernel.load()
+    if EXPECTED:
+        assert kernel is not None, adam_kernel.reason()
+        assert kernel.sqrt == "mkl"  # torch.sqrt is MKL's VML square root on these builds
+        assert adam_kernel.reason().startswith("on:")
+    elif kernel is None:
+        assert adam_kernel.reason().startswith(("off:", "no kernel:"))
+
+
+@pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
+def test_the_self_check_rejects_another_rounding():
+    """The self-check has teeth: the same kernel with IEEE's correctly rounded sqrt differs from
+    torch.sqrt (MKL) in the last bit often enough that the probe catches it."""
+    kernel = adam_kernel.load()
+    assert adam_kernel.self_check(kernel)
+    assert not adam_kernel.self_check(adam_kernel.AdamKernel(kernel.function, "ieee", None))
+
+
+@pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
+@pytest.mark.parametrize("betas", [(0.9, 0.999), (0.2, 0.95)])
+def test_flat_adam_native_equals_torch_kernels_over_many_steps(betas):
+    """A Hopper-sized stack of 3 networks (not a multiple of the kernel's block), 300 steps with an lr
+    drop and the runner's flush-to-zero setting: parameters and moments identical to torch's kernels."""
+    n = 3 * 69_123
+    g = torch.Generator().manual_seed(3)
+    start = torch.randn(n, generator=g) * 0.05
+    denormals = torch.set_flush_denormal(True)
+    try:
+        opts = []
+        for native in (True, False):
+            flat, grad = start.clone(), torch.zeros(n)
+            opts.append((FlatAdam(flat, grad, lr=1e-3, weight_decay=1e-5, betas=betas, native=native), flat, grad))
+        assert opts[0][0].kernel is not None and opts[1][0].kernel is None
+        for step in range(300):
+            gr = torch.randn(n, generator=g) * 10.0 ** float(-(step % 7))
+            for opt, _, grad in opts:
+                if step == 150:
+                    opt.param_groups[0]["lr"] = 5e-4
+                grad.copy_(gr)
+                opt.update()
+    finally:
+        torch.set_flush_denormal(denormals)
+    (a, fa, _), (b, fb, _) = opts
+    assert torch.equal(fa, fb)
+    assert all(torch.equal(x, y) for x, y in zip(a._moments, b._moments, strict=True))
+    assert not torch.equal(fa, start)
+
+
+def test_off_switch_and_unusable_buffers(monkeypatch):
+    monkeypatch.setenv("FSBENCH_NATIVE_ADAM", "0")
+    assert adam_kernel.load() is None
+    assert adam_kernel.reason() == "off: FSBENCH_NATIVE_ADAM=0"
+    assert FlatAdam(torch.zeros(8), torch.zeros(8), lr=1e-3).kernel is None
+    monkeypatch.delenv("FSBENCH_NATIVE_ADAM")
+    assert (FlatAdam(torch.zeros(8), torch.zeros(8), lr=1e-3).kernel is None) == (adam_kernel.compiled() is None)
+    assert not adam_kernel.usable(torch.zeros(4, dtype=torch.float64), torch.zeros(4, dtype=torch.float64))
+    assert not adam_kernel.usable(torch.zeros(4, 2).T, torch.zeros(4, 2).T)
+    assert not adam_kernel.usable(torch.zeros(4), torch.zeros(5))
+    assert FlatAdam(torch.zeros(8, dtype=torch.float64), torch.zeros(8, dtype=torch.float64), lr=1e-3).kernel is None
+    with pytest.raises(RuntimeError, match="no one-pass Adam kernel"):
+        FlatAdam(torch.zeros(8, dtype=torch.float64), torch.zeros(8, dtype=torch.float64), lr=1e-3, native=True)
+
+
+def test_a_missing_compiler_falls_back(monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    try:
+        assert adam_kernel.compiled.__wrapped__() is None
+        assert adam_kernel.reason().startswith("no kernel:")
+    finally:
+        adam_kernel.compiled.cache_clear()  # the next load() compiles again, under the real environment
