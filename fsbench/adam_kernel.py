@@ -17,7 +17,8 @@ scalar is first rounded to float32, as torch rounds a scalar for a float32 tenso
 - ``exp_avg_sq.sqrt()``: MKL's VML square root (high-accuracy mode) where torch is built with MKL --
   not IEEE's correctly rounded ``sqrt``: the two differ in the last bit for ~16 % of elements, so the
   kernel calls the very function torch calls (``VMSSQRT_`` from ``libtorch_cpu``); IEEE ``sqrtf``
-  otherwise;
+  otherwise. That call is two thirds of the kernel's time on an AMD EPYC (0.55-0.65 ns per element in
+  every VML accuracy mode, against ~0.2 ns for the rest of the pass), the price of torch's bits;
 - ``(root / bias_correction2_sqrt).add_(eps)`` and ``param.addcdiv_(m, denom, value=-s)``: IEEE division,
   ``param + (-s * m) / denom``.
 
