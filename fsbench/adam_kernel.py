@@ -46,6 +46,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -82,6 +83,45 @@ class AdamKernel:
         self.function(_ptr(param), _ptr(grad), _ptr(exp_avg), _ptr(exp_avg_sq), param.numel(),
                       weight_decay, 1 - beta1, beta2, 1 - beta2, bias_correction2_sqrt, eps,
                       -(lr / bias_correction1), self._vml_sqrt, VML_MODE)
+
+
+class OnePassAdam(torch.optim.Optimizer):
+    """``torch.optim.Adam(params, lr, betas, eps, weight_decay)`` as torch runs it by default on the CPU (the
+    single-tensor path), each tensor stepped by the one-pass kernel where :func:`load` offers one and the
+    tensor suits it (:func:`usable`), by torch's kernels otherwise: the same bits either way, elementwise.
+
+    :func:`fsbench.training.fit`'s optimiser. The per-parameter state is torch's (``step``, ``exp_avg``,
+    ``exp_avg_sq``; ``step`` a Python int here, a float32 tensor in torch: equal below 2**24 steps), read
+    and written in place, and the lr is read from ``param_groups`` every step, so torch's lr schedulers
+    drive it as they drive ``Adam``. No ``amsgrad``, ``maximize``, ``foreach`` or ``fused`` options.
+    """
+
+    def __init__(self, params: Iterable[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8, weight_decay: float = 0.0):
+        super().__init__(params, {"lr": lr, "betas": betas, "eps": eps, "weight_decay": weight_decay})
+        self.kernel = load()
+
+    @torch.no_grad()
+    def step(self, closure: None = None) -> None:  # type: ignore[override]
+        if closure is not None:
+            raise ValueError("OnePassAdam.step takes no closure")
+        for group in self.param_groups:
+            lr, betas, eps, wd = group["lr"], group["betas"], group["eps"], group["weight_decay"]
+            for param in group["params"]:
+                grad = param.grad
+                if grad is None:
+                    continue
+                state = self.state[param]
+                if not state:
+                    state["step"] = 0
+                    state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                    state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                state["step"] += 1
+                moments = (state["exp_avg"], state["exp_avg_sq"])
+                if self.kernel is not None and usable(param, grad, *moments):
+                    self.kernel.step(param, grad, *moments, lr, betas, eps, wd, state["step"])
+                else:
+                    _torch_step(param, grad, *moments, lr, betas, eps, wd, state["step"])
 
 
 def usable(*tensors: torch.Tensor) -> bool:

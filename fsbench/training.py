@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import re
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
+from fsbench.adam_kernel import OnePassAdam
 from fsbench.seeding import derive_seed
 
 
@@ -77,10 +78,18 @@ class FitResult:
     steps: int
 
 
-def optimizer(params: list[torch.Tensor], config: BCConfig) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.MultiStepLR]:
+def optimizer(params: Sequence[torch.Tensor], config: BCConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.MultiStepLR]:
     """``config``'s Adam (L2 weight decay added to the gradient) over ``params`` and its per-epoch lr
-    schedule: the one place both :func:`fit` and :func:`fsbench.batched.fit_batch` build them."""
-    opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=config.fused_adam or None)
+    schedule: the one place both :func:`fit` and :func:`fsbench.batched.fit_batch` build them.
+
+    torch's default Adam on the CPU is :class:`fsbench.adam_kernel.OnePassAdam` (its bits, one pass per
+    tensor where the checked kernel loads); ``fused_adam`` and parameters on another device get
+    ``torch.optim.Adam`` itself, as before."""
+    opt: torch.optim.Optimizer
+    if config.fused_adam or any(p.device.type != "cpu" for p in params):
+        opt = torch.optim.Adam(params, lr=config.lr, weight_decay=config.weight_decay, fused=config.fused_adam or None)
+    else:
+        opt = OnePassAdam(params, lr=config.lr, weight_decay=config.weight_decay)
     return opt, lr_schedule(opt, config)
 
 

@@ -91,3 +91,53 @@ def test_a_missing_compiler_falls_back(monkeypatch):
         assert adam_kernel.reason().startswith("no kernel:")
     finally:
         adam_kernel.compiled.cache_clear()  # the next load() compiles again, under the real environment
+
+
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-5])
+def test_fit_with_one_pass_adam_is_fit_with_torch_adam(monkeypatch, weight_decay):
+    """fsbench.training.fit's optimiser (OnePassAdam, the kernel where it loads) gives the bits of fit with
+    torch.optim.Adam itself: parameters, per-epoch losses and lrs, through the schedule's drops, with a
+    partial last minibatch; for the whole network and for the head only (Head Fine-Tuning)."""
+    from fsbench import training
+    from fsbench.policy import PolicyNetwork
+    from fsbench.training import BCConfig, fit
+
+    g = torch.Generator().manual_seed(11)
+    obs, actions = torch.randn(203, 11, generator=g), torch.rand(203, 3, generator=g) * 2 - 1
+    config = BCConfig(epochs=4, lr=3e-3, weight_decay=weight_decay)
+    torch.manual_seed(0)
+    start = PolicyNetwork(11, 3)
+    for head_only in (False, True):
+        runs = []
+        for reference in (False, True):
+            if reference:
+                monkeypatch.setattr(training, "OnePassAdam", torch.optim.Adam)
+            net = PolicyNetwork(11, 3)
+            net.load_state_dict(start.state_dict())
+            params = list(net.linear_layers()[-1].parameters()) if head_only else None
+            result = fit(net, obs, actions, config, seed=5, params=params)
+            runs.append((result, [p.detach().clone() for p in net.parameters()]))
+            monkeypatch.undo()
+        (ours, ours_params), (ref, ref_params) = runs
+        assert ours.losses == ref.losses and ours.lrs == ref.lrs and ours.steps == ref.steps
+        assert all(torch.equal(a, b) for a, b in zip(ours_params, ref_params, strict=True))
+        assert ours.lrs[-1] < ours.lrs[0]
+
+
+def test_one_pass_adam_steps_what_has_a_gradient_and_falls_back_per_tensor():
+    """Parameters without a gradient are skipped (state untouched); a float64 tensor, which the kernel
+    cannot step, is stepped by torch's kernels beside float32 ones -- both equal to torch.optim.Adam."""
+    g = torch.Generator().manual_seed(2)
+    tensors = [torch.randn(300, generator=g), torch.randn(7, dtype=torch.float64, generator=g), torch.randn(5, generator=g)]
+    ours = [t.clone().requires_grad_() for t in tensors]
+    ref = [t.clone().requires_grad_() for t in tensors]
+    opt, opt_ref = adam_kernel.OnePassAdam(ours, lr=1e-2, weight_decay=1e-3), torch.optim.Adam(ref, lr=1e-2, weight_decay=1e-3)
+    for _ in range(20):
+        grads = [torch.randn(t.shape, dtype=t.dtype, generator=g) for t in tensors]
+        for group in (ours, ref):
+            for i, (p, gr) in enumerate(zip(group, grads, strict=True)):
+                p.grad = None if i == 2 else gr.clone()
+        opt.step()
+        opt_ref.step()
+    assert all(torch.equal(a, b) for a, b in zip(ours, ref, strict=True))
+    assert ours[2].detach().equal(tensors[2]) and not opt.state[ours[2]]
