@@ -150,7 +150,8 @@ class _Workspace:
 
 
 FLAT_ADAM_CHUNK = 1 << 19
-"""Elements per slice that :class:`FlatAdam` runs its eight kernels over before moving to the next: its
+"""Elements per slice that :class:`FlatAdam` runs torch's eight kernels over before moving to the next, when
+it runs them (no one-pass kernel, :mod:`fsbench.adam_kernel`, which blocks by 2048 elements itself): its
 six arrays of a slice (12 MiB) stay in the last-level cache between kernels. Measured 2026-12-22 (one
 thread, the other core busy, 32 MiB L3): 2.0-2.9 ns per weight and step from 8 to 64 stacked Hopper
 networks, against 2.0-3.8 for one pass over the whole buffer and 2.4-3.8 for 64k-element slices.
