@@ -25,7 +25,7 @@ scalar is first rounded to float32, as torch rounds a scalar for a float32 tenso
 The formulas are not trusted, they are checked: :func:`load` compiles the C source beside this file
 (``adam_kernel.c``, ``-O3 -march=native -ffp-contract=off``) with the machine's C compiler, then steps a
 random probe (several blocks and a ragged tail, magnitudes from 1e-30 to 10, exact zeros, with and
-without weight decay, both ``lerp`` formulas, an lr change) with the kernel and with torch's kernels, and
+without weight decay, both ``lerp`` formulas, an lr change) with the kernel and with ``torch.optim.Adam`` itself, and
 uses the kernel only if every parameter and moment agrees bit for bit. Otherwise -- another torch build
 or CPU whose kernels round otherwise, no C compiler, no MKL symbol -- it returns ``None`` and
 :class:`~fsbench.batched.FlatAdam` runs torch's kernels: the same bits, slower. ``load.reason()`` says
@@ -61,9 +61,6 @@ those are); ``-fno-math-errno`` lets ``sqrtf`` vectorise (it sets no ``errno`` t
 
 VML_MODE = 0x2 | 0x140000 | 0x100
 """The mode torch passes to MKL's VML functions: ``VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE``."""
-
-_FLOAT_P = ctypes.POINTER(ctypes.c_float)
-
 
 @dataclass(frozen=True)
 class AdamKernel:
@@ -164,19 +161,24 @@ def _probe(n: int, seed: int) -> tuple[torch.Tensor, list[torch.Tensor]]:
 
 
 def self_check(kernel: AdamKernel, n: int = 3 * 2048 + 37) -> bool:
-    """Whether ``kernel`` reproduces :func:`_torch_step` bit for bit on a probe of ``n`` elements (parameters
-    and both moments, after every step), over weight decays, both ``lerp`` formulas and an lr change."""
+    """Whether ``kernel`` reproduces ``torch.optim.Adam`` itself (its default single-tensor path) bit for bit
+    on a probe of ``n`` elements (parameters and both moments, after every step), over weight decays, both
+    ``lerp`` formulas and an lr change: the check is against the installed torch, not a transcription."""
     for seed, (betas, weight_decay) in enumerate([((0.9, 0.999), 1e-5), ((0.9, 0.999), 0.0), ((0.3, 0.99), 1e-2)]):
         param, grads = _probe(n, seed)
         ours = [param.clone(), torch.empty(n), torch.zeros(n), torch.zeros(n)]
-        ref = [param.clone(), torch.empty(n), torch.zeros(n), torch.zeros(n)]
+        ref = param.clone().requires_grad_()
+        adam = torch.optim.Adam([ref], lr=1e-3, betas=betas, eps=1e-8, weight_decay=weight_decay, foreach=False)
         for step, grad in enumerate(grads, start=1):
             lr = 1e-3 if step < 4 else 5e-4
+            adam.param_groups[0]["lr"] = lr
             ours[1].copy_(grad)
-            ref[1].copy_(grad)
+            ref.grad = grad.clone()
             kernel.step(ours[0], ours[1], ours[2], ours[3], lr, betas, 1e-8, weight_decay, step)
-            _torch_step(ref[0], ref[1], ref[2], ref[3], lr, betas, 1e-8, weight_decay, step)
-            if not all(torch.equal(a, b) for a, b in zip(ours, ref, strict=True)):
+            adam.step()
+            state = adam.state[ref]
+            if not (torch.equal(ours[0], ref.detach()) and torch.equal(ours[2], state["exp_avg"])
+                    and torch.equal(ours[3], state["exp_avg_sq"])):
                 return False
     return True
 
