@@ -178,7 +178,7 @@ class FlatAdam(torch.optim.Optimizer):
     live in the object, not in ``state``, so ``state_dict`` does not checkpoint them (a fit is never resumed).
 
     Where it can, it runs all eight kernels' arithmetic as one pass of :mod:`fsbench.adam_kernel` (checked
-    bit for bit against these kernels when loaded; ``native=False`` keeps torch's kernels, ``native=None``
+    bit for bit against ``torch.optim.Adam`` when loaded; ``native=False`` keeps torch's kernels, ``native=None``
     uses the kernel when :func:`fsbench.adam_kernel.load` offers one and the buffers suit it).
     """
 
