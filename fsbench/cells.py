@@ -17,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import time
 import traceback
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -151,63 +151,8 @@ def batch_cells(cells: Sequence[CellKey], *, batchable: bool, cell_bytes: Mappin
     return tasks
 
 
-TASK_SHARE = 8
-""":func:`balance_tasks` splits tasks until none that can be split costs more than ``1 / TASK_SHARE`` of a
-worker's share of the run. Greedy largest-first scheduling ends within one task's cost of the ideal, so
-that bounds a run's idle tail by ~1/8 of its length; with one task per env and seed the main job's 9 tasks
-on 2 workers left one core idle for the last 120 of 674 s (measured)."""
-
-
-def task_cost(task: Sequence[CellKey]) -> int:
-    """A task's relative cost for scheduling: its cells' shots (adaptation and its data grow with K), plus one
-    per cell for what every cell pays (query prediction, a reward block)."""
-    return sum(k.shots + 1 for k in task)
-
-
-def balance_tasks(tasks: Sequence[tuple[CellKey, ...]], workers: int, share: int = TASK_SHARE,
-                  can_split: Callable[[tuple[CellKey, ...]], bool] = lambda task: True) -> list[tuple[CellKey, ...]]:
-    """``tasks`` re-cut so that ``workers`` workers finish together, largest first.
-
-    With more than one worker, while the costliest task (:func:`task_cost`) that ``can_split`` allows and
-    that holds cells of more than one shot count costs more than ``1 / share`` of a worker's share of the
-    whole, it is split in two by
-    shot count (its costliest K alone, the rest together), so every part still stacks all its variants at
-    each K (the batched adaptation's batch size is unchanged). Then the tasks are ordered by cost, largest
-    first (LPT scheduling). The cells and every result are the same as without it: a cell's numbers never
-    depend on its task's other cells (a variant's target and random rewards, seeded per variant and seed,
-    are recomputed by each task that needs them). A split task loads its variants' data and pretrained
-    state once more (~2 s here).
-    """
-    out = [tuple(t) for t in tasks]
-    if workers > 1:
-        limit = sum(task_cost(t) for t in out) / workers / share
-        while True:
-            splittable = [t for t in out if len({k.shots for k in t}) > 1 and task_cost(t) > limit and can_split(t)]
-            if not splittable:
-                break
-            task = max(splittable, key=task_cost)
-            by_shots: dict[int, list[CellKey]] = {}
-            for key in task:
-                by_shots.setdefault(key.shots, []).append(key)
-            heaviest = max(by_shots, key=lambda k: task_cost(by_shots[k]))
-            out.remove(task)
-            out += [tuple(by_shots[heaviest]), tuple(k for k in task if k.shots != heaviest)]
-    return sorted(out, key=task_cost, reverse=True)
-
-
 __all__ = [
-    "CONTENT_FILES",
-    "DEFAULT_BATCH_BYTES",
-    "MAX_BATCH_CELLS",
-    "TASK_SHARE",
-    "DatasetIdentity",
-    "adapt_batch_bytes",
-    "balance_tasks",
-    "batch_cells",
+    "CONTENT_FILES", "DEFAULT_BATCH_BYTES", "MAX_BATCH_CELLS", "DatasetIdentity", "adapt_batch_bytes", "batch_cells",
     "content_hash",
-    "dataset_identity",
-    "error_cell",
-    "error_text",
-    "task_cost",
-    "units_of",
+    "dataset_identity", "error_cell", "error_text", "units_of",
 ]

@@ -69,7 +69,6 @@ from fsbench.cells import (
     MAX_BATCH_CELLS,
     DatasetIdentity,
     adapt_batch_bytes,
-    balance_tasks,
     batch_cells,
     dataset_identity,
     error_cell,
@@ -902,22 +901,14 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
     max_cells = max(1, min(MAX_BATCH_CELLS, math.ceil(total / max(1, config.workers))))
     dims = _env_dims({job.env for job in todo})
     budget = config.batch_bytes or DEFAULT_BATCH_BYTES
-    batches: list[tuple[CellKey, ...]] = []
-    job_of: dict[CellKey, PretrainJob] = {}
+    tasks: list[tuple[Any, ...]] = []
     for job, keys in todo.items():
         obs_dim, act_dim = dims[job.env]
         cell_bytes = {k: adapt_batch_bytes(obs_dim, act_dim, k * p.suite.rollouts.steps, 1) for k in config.shots}
-        batches += batch_cells(keys, batchable=config.batch and p.methods[job.method].batchable, cell_bytes=cell_bytes,
-                               budget_bytes=budget, max_cells=max_cells)
-        job_of.update((k, job) for k in keys)
-    tasks: list[tuple[Any, ...]] = []
-    # Batched methods' tasks cut by shot count until the workers end together, all tasks largest first; a
-    # one-task method keeps one task per variant (its tasks are that small already).
-    batchable = {name: config.batch and d.batchable for name, d in p.methods.items()}
-    for batch in balance_tasks(batches, config.workers, can_split=lambda t: batchable[job_of[t[0]].method]):
-        job = job_of[batch[0]]
-        tasks.append((job, batch, cache_of[job], p.suite.name, config.store_root, config.episodes, run_ids[job.method],
-                      config.batch))
+        for batch in batch_cells(keys, batchable=config.batch and p.methods[job.method].batchable, cell_bytes=cell_bytes,
+                                 budget_bytes=budget, max_cells=max_cells):
+            tasks.append((job, batch, cache_of[job], p.suite.name, config.store_root, config.episodes, run_ids[job.method],
+                          config.batch))
     bar = _bar(progress, total, "cells")
 
     def on_done(i: int, cells: list[CellResult] | None, error: str | None) -> None:
