@@ -88,7 +88,8 @@ class OnePassAdam(torch.optim.Optimizer):
     tensor suits it (:func:`usable`), by torch's kernels otherwise: the same bits either way, elementwise.
 
     :func:`fsbench.training.fit`'s optimiser. The per-parameter state is torch's (``step``, ``exp_avg``,
-    ``exp_avg_sq``; ``step`` a Python int here, a float32 tensor in torch: equal below 2**24 steps), read
+    ``exp_avg_sq``; ``step`` a Python int here, a float32 tensor in torch: equal below 2**24 steps) and
+    ``native``, whether the kernel steps that parameter (decided once, off the step's hot path), read
     and written in place, and the lr is read from ``param_groups`` every step, so torch's lr schedulers
     drive it as they drive ``Adam``. No ``amsgrad``, ``maximize``, ``foreach`` or ``fused`` options.
     """
@@ -113,9 +114,13 @@ class OnePassAdam(torch.optim.Optimizer):
                     state["step"] = 0
                     state["exp_avg"] = torch.zeros_like(param, memory_format=torch.preserve_format)
                     state["exp_avg_sq"] = torch.zeros_like(param, memory_format=torch.preserve_format)
+                    # checked once: the parameter and its moments keep their layout; a ``.grad`` always has
+                    # the parameter's dtype, device and shape (torch enforces it), so only its layout is checked
+                    state["native"] = self.kernel is not None and usable(param, state["exp_avg"], state["exp_avg_sq"])
                 state["step"] += 1
                 moments = (state["exp_avg"], state["exp_avg_sq"])
-                if self.kernel is not None and usable(param, grad, *moments):
+                if state["native"] and grad.is_contiguous():
+                    assert self.kernel is not None
                     self.kernel.step(param, grad, *moments, lr, betas, eps, wd, state["step"])
                 else:
                     _torch_step(param, grad, *moments, lr, betas, eps, wd, state["step"])
