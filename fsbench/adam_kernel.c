@@ -8,17 +8,112 @@
  */
 #include <math.h>
 #include <stddef.h>
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#endif
 
 /* MKL's VML single-precision square root, Fortran interface (what torch.sqrt calls where torch is built
  * with MKL): n elements of a into r, under a VML mode. */
 typedef void (*vml_sqrt_t)(const int *n, const float *a, float *r, const long long *mode);
 
+#ifndef BLOCK
 #define BLOCK 2048 /* elements per block: a block's moments and square roots stay in L1/L2 between loops */
+#endif
+
+/* How the block's square roots are taken (the kernel's sqrt_kind argument). */
+enum { SQRT_IEEE = 0, SQRT_VML_CALL = 1, SQRT_RSQRT_NEWTON = 2 };
+
+int fsbench_has_rsqrt_newton(void) {
+#if defined(__SSE__)
+    return 1;
+#else
+    return 0;
+#endif
+}
+
+#if defined(__SSE__)
+/* The arithmetic of MKL's SSE high-accuracy single sqrt kernel (mkl_vml_kernel_sSqrt_EXHAynn, the one MKL
+ * runs on AMD CPUs), read off its machine code: y = rsqrtps(x), s = x y, h = y / 2, e = 1/2 - s h,
+ * s' = s e + s, h' = h e + h, result (x - s' s') h' + s', every operation rounded (no fused multiply-add);
+ * IEEE's sqrt for the lanes it sends to its scalar path (zero, subnormal, x > 0x7f7ff000 as bits, negative,
+ * inf, nan). rsqrtps is an approximation each CPU model defines for itself, so this equals MKL's result only
+ * on a CPU whose MKL runs that kernel and whose rsqrtps is the one of the vector width used here: the caller
+ * (fsbench/adam_kernel.py) checks it against torch.sqrt before using it. */
+#if defined(__AVX__)
+#define LANES 8
+typedef __m256 vf;
+#define VLOAD _mm256_loadu_ps
+#define VSTORE _mm256_storeu_ps
+#define VSET1 _mm256_set1_ps
+#define VMUL _mm256_mul_ps
+#define VADD _mm256_add_ps
+#define VSUB _mm256_sub_ps
+#define VRSQRT _mm256_rsqrt_ps
+#define VSQRT _mm256_sqrt_ps
+#define VNORMAL(x, lo, hi) _mm256_and_ps(_mm256_cmp_ps(x, lo, _CMP_GE_OQ), _mm256_cmp_ps(x, hi, _CMP_LE_OQ))
+#define VBLEND(a, b, mask) _mm256_blendv_ps(a, b, mask)
+#define VALL(mask) (_mm256_movemask_ps(mask) == 0xff)
+#else
+#define LANES 4
+typedef __m128 vf;
+#define VLOAD _mm_loadu_ps
+#define VSTORE _mm_storeu_ps
+#define VSET1 _mm_set1_ps
+#define VMUL _mm_mul_ps
+#define VADD _mm_add_ps
+#define VSUB _mm_sub_ps
+#define VRSQRT _mm_rsqrt_ps
+#define VSQRT _mm_sqrt_ps
+#define VNORMAL(x, lo, hi) _mm_and_ps(_mm_cmpge_ps(x, lo), _mm_cmple_ps(x, hi))
+#define VBLEND(a, b, mask) _mm_or_ps(_mm_and_ps(mask, b), _mm_andnot_ps(mask, a))
+#define VALL(mask) (_mm_movemask_ps(mask) == 0xf)
+#endif
+
+static inline vf rsqrt_newton(vf x) {
+    const vf half = VSET1(0.5f), lo = VSET1(0x1p-126f), hi = VSET1(0x1.ffe000p+127f); /* 0x00800000, 0x7f7ff000 */
+    const vf y = VRSQRT(x);
+    const vf s = VMUL(x, y), h = VMUL(y, half);
+    const vf e = VSUB(half, VMUL(s, h));
+    const vf s1 = VADD(VMUL(s, e), s), h1 = VADD(VMUL(h, e), h);
+    const vf r = VADD(VMUL(VSUB(x, VMUL(s1, s1)), h1), s1);
+    const vf normal = VNORMAL(x, lo, hi);
+    if (VALL(normal)) return r; /* the common case: IEEE's sqrt (the divider's time) only where a lane needs it */
+    return VBLEND(VSQRT(x), r, normal);
+}
+
+/* n square roots of a into r, n <= BLOCK; the ragged tail goes through the same vector code. Like MKL's
+ * kernel under torch's mode (VML_FTZDAZ_OFF), it computes with subnormals kept (MXCSR 0x1f80: no
+ * flush-to-zero, no denormals-are-zero, round to nearest) whatever the thread's setting (the runner
+ * flushes denormals: torch.set_flush_denormal), and restores the thread's MXCSR afterwards. */
+static void rsqrt_newton_block(const float *a, float *r, int n) {
+    const unsigned int csr = _mm_getcsr(), wanted = (csr & 0xffff003fu) | 0x1f80u;
+    if (wanted != csr) _mm_setcsr(wanted);
+    int i = 0;
+    for (; i + LANES <= n; i += LANES) VSTORE(r + i, rsqrt_newton(VLOAD(a + i)));
+    if (i < n) {
+        float in[LANES], out[LANES];
+        for (int j = 0; j < LANES; j++) in[j] = i + j < n ? a[i + j] : 1.0f;
+        VSTORE(out, rsqrt_newton(VLOAD(in)));
+        for (int j = 0; i + j < n; j++) r[i + j] = out[j];
+    }
+    if (wanted != csr) _mm_setcsr(csr);
+}
+
+/* For the check against torch.sqrt: the emulated square root of n floats. */
+void fsbench_rsqrt_newton(const float *a, float *r, size_t n) {
+    for (size_t start = 0; start < n; start += BLOCK)
+        rsqrt_newton_block(a + start, r + start, (int)(n - start < BLOCK ? n - start : BLOCK));
+}
+#else
+void fsbench_rsqrt_newton(const float *a, float *r, size_t n) {
+    for (size_t i = 0; i < n; i++) r[i] = sqrtf(a[i]);
+}
+#endif
 
 void fsbench_adam_step(float *restrict param, const float *restrict grad, float *restrict exp_avg,
                        float *restrict exp_avg_sq, size_t n, float weight_decay, float lerp_weight,
                        float beta2, float one_minus_beta2, float bias_correction2_sqrt, float eps,
-                       float neg_step_size, vml_sqrt_t vml_sqrt, long long vml_mode) {
+                       float neg_step_size, int sqrt_kind, vml_sqrt_t vml_sqrt, long long vml_mode) {
     float root[BLOCK];
     const int small = fabsf(lerp_weight) < 0.5f; /* torch's lerp picks its formula by the weight */
     const float coeff = small ? lerp_weight : lerp_weight - 1.0f;
@@ -54,8 +149,12 @@ void fsbench_adam_step(float *restrict param, const float *restrict grad, float 
             }
         }
         /* exp_avg_sq.sqrt() */
-        if (vml_sqrt) {
+        if (sqrt_kind == SQRT_VML_CALL && vml_sqrt) {
             vml_sqrt(&k, v, root, &vml_mode);
+#if defined(__SSE__)
+        } else if (sqrt_kind == SQRT_RSQRT_NEWTON) {
+            rsqrt_newton_block(v, root, k);
+#endif
         } else {
             for (int i = 0; i < k; i++) root[i] = sqrtf(v[i]);
         }

@@ -15,10 +15,20 @@ scalar is first rounded to float32, as torch rounds a scalar for a float32 tenso
   ``fma(w - 1, d - m, d)``;
 - ``exp_avg_sq.mul_(beta2).addcmul_(d, d, value=c)``: ``fma(c * d, d, v * beta2)``;
 - ``exp_avg_sq.sqrt()``: MKL's VML square root (high-accuracy mode) where torch is built with MKL --
-  not IEEE's correctly rounded ``sqrt``: the two differ in the last bit for ~16 % of elements, so the
-  kernel calls the very function torch calls (``VMSSQRT_`` from ``libtorch_cpu``); IEEE ``sqrtf``
-  otherwise. That call is two thirds of the kernel's time on an AMD EPYC (0.55-0.65 ns per element in
-  every VML accuracy mode, against ~0.2 ns for the rest of the pass), the price of torch's bits;
+  not IEEE's correctly rounded ``sqrt``: the two differ in the last bit for ~16 % of elements on an AMD
+  EPYC (9 % in [1, 2), 30 % in [2, 4); 0.7 % on an Intel Xeon, whose MKL runs another kernel). Calling
+  MKL per block (``VMSSQRT_`` from ``libtorch_cpu``, the function torch calls) costs two thirds of the
+  kernel's time on an AMD EPYC (0.55-0.65 ns per element, against ~0.2 ns for the rest of the pass).
+  So the kernel computes MKL's result inline where it can: on AMD CPUs MKL runs its SSE kernel
+  (``mkl_vml_kernel_sSqrt_EXHAynn``; seen with gdb), whose machine code is ``rsqrtps`` and one
+  refinement, ``s = x y, h = y / 2, e = 1/2 - s h, s' = s e + s, h' = h e + h``, result
+  ``(x - s' s') h' + s'``, each operation rounded, IEEE's ``sqrt`` for zero, subnormals, the largest
+  floats (above ``0x7f7ff000``), inf and nan, computed with subnormals kept (MXCSR ``0x1f80``) whatever
+  the thread's flush-to-zero setting. That formula, with the same CPU's ``rsqrtps``, gave MKL's bits for
+  all 2**31 non-negative floats on the AMD EPYC of session 28 (``"rsqrt-newton"``). ``rsqrtps`` is each CPU
+  model's own approximation and MKL picks its kernel by CPU, so this is checked, not assumed, on every
+  machine (:func:`rsqrt_newton_matches_torch`: every float in [1, 4), the edges, random floats); where it
+  fails, the kernel calls MKL (``"mkl"``), and without MKL it uses IEEE's ``sqrtf`` (``"ieee"``);
 - ``(root / bias_correction2_sqrt).add_(eps)`` and ``param.addcdiv_(m, denom, value=-s)``: IEEE division,
   ``param + (-s * m) / denom``.
 
@@ -32,9 +42,10 @@ or CPU whose kernels round otherwise, no C compiler, no MKL symbol -- it returns
 which happened.
 
 Nothing is cached: each process compiles its own copy into a temporary directory that is deleted once
-the library is loaded (~0.1-0.3 s), so no code written earlier or elsewhere is ever loaded.
-``FSBENCH_NATIVE_ADAM=0`` turns the kernel off (read whenever a :class:`~fsbench.batched.FlatAdam` is made);
-``CC`` picks the compiler (default ``cc``).
+the library is loaded (~0.1-0.3 s; the inline square root's check ~0.1-0.3 s more), so no code written
+earlier or elsewhere is ever loaded. ``FSBENCH_NATIVE_ADAM=0`` turns the kernel off, ``FSBENCH_NATIVE_ADAM=mkl``
+(or another key of :data:`SQRT_KINDS`) allows only that square root (read whenever a
+:class:`~fsbench.batched.FlatAdam` or :class:`OnePassAdam` is made); ``CC`` picks the compiler (default ``cc``).
 """
 
 from __future__ import annotations
@@ -62,9 +73,14 @@ those are); ``-fno-math-errno`` lets ``sqrtf`` vectorise (it sets no ``errno`` t
 VML_MODE = 0x2 | 0x140000 | 0x100
 """The mode torch passes to MKL's VML functions: ``VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE``."""
 
+SQRT_KINDS = {"ieee": 0, "mkl": 1, "rsqrt-newton": 2}
+"""The kernel's square roots: IEEE's ``sqrtf``; a call of MKL's ``VMSSQRT_`` per block; MKL's SSE
+high-accuracy algorithm computed inline (:func:`rsqrt_newton_matches_torch`)."""
+
+
 @dataclass(frozen=True)
 class AdamKernel:
-    """The loaded kernel and the square root it was checked with (``"mkl"`` or ``"ieee"``)."""
+    """The loaded kernel and the square root it was checked with (a key of :data:`SQRT_KINDS`)."""
 
     function: ctypes._CFuncPtr  # type: ignore[name-defined]
     sqrt: str
@@ -79,7 +95,7 @@ class AdamKernel:
         bias_correction2_sqrt = (1 - beta2 ** float(step)) ** 0.5
         self.function(_ptr(param), _ptr(grad), _ptr(exp_avg), _ptr(exp_avg_sq), param.numel(),
                       weight_decay, 1 - beta1, beta2, 1 - beta2, bias_correction2_sqrt, eps,
-                      -(lr / bias_correction1), self._vml_sqrt, VML_MODE)
+                      -(lr / bias_correction1), SQRT_KINDS[self.sqrt], self._vml_sqrt, VML_MODE)
 
 
 class OnePassAdam(torch.optim.Optimizer):
@@ -217,43 +233,97 @@ def _compile() -> ctypes.CDLL:
         shutil.rmtree(build, ignore_errors=True)
 
 
-_REASON = ["not loaded yet"]
+_REASONS: dict[str | None, str] = {}
+"""Why :func:`compiled` returned what it did, per ``only``."""
+
+
+NATIVE_ENV = "FSBENCH_NATIVE_ADAM"
+"""``0`` turns the kernel off; a key of :data:`SQRT_KINDS` (``mkl``, ``rsqrt-newton``, ``ieee``) allows only that
+square root (still checked: the kernel is off if it fails); unset, empty or ``1``: the first that passes."""
+
+
+def _setting() -> str:
+    value = os.environ.get(NATIVE_ENV, "1").strip() or "1"
+    if value not in ("0", "1", *SQRT_KINDS):
+        raise ValueError(f"{NATIVE_ENV}={value!r}: expected 0, 1 or one of {', '.join(SQRT_KINDS)}")
+    return value
 
 
 def load() -> AdamKernel | None:
     """The checked kernel, or None: when ``FSBENCH_NATIVE_ADAM=0`` (read at every call, so a process can
     switch it) or when :func:`compiled` has none (then :func:`reason` says why)."""
-    if os.environ.get("FSBENCH_NATIVE_ADAM", "1") == "0":
+    setting = _setting()
+    if setting == "0":
         return None
-    return compiled()
+    return compiled(None if setting == "1" else setting)
 
 
 @functools.cache
-def compiled() -> AdamKernel | None:
-    """The kernel, compiled and checked once per process, or None (then :func:`reason` says why)."""
+def compiled(only: str | None = None) -> AdamKernel | None:
+    """The kernel, compiled and checked once per process, or None (then :func:`reason` says why): with the
+    first square root that passes the checks, in the order inline MKL algorithm, MKL call, IEEE; with the
+    square root ``only`` (a key of :data:`SQRT_KINDS`) if given."""
     try:
-        function = _compile().fsbench_adam_step
+        library = _compile()
     except (OSError, subprocess.SubprocessError) as exc:
-        _REASON[0] = f"no kernel: {exc}"
+        _REASONS[only] = f"no kernel: {exc}"
         return None
+    function = library.fsbench_adam_step
     function.restype = None
-    function.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t] + [ctypes.c_float] * 7 + [ctypes.c_void_p,
-                                                                                               ctypes.c_longlong]
+    function.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t] + [ctypes.c_float] * 7 + [
+        ctypes.c_int, ctypes.c_void_p, ctypes.c_longlong]
+    vml = _mkl_sqrt()
+    candidates = []
+    if vml is not None and library.fsbench_has_rsqrt_newton() and rsqrt_newton_matches_torch(library):
+        candidates.append(("rsqrt-newton", None))
+    if vml is not None:
+        candidates.append(("mkl", vml))
+    candidates.append(("ieee", None))
+    if only is not None:
+        candidates = [(name, address) for name, address in candidates if name == only]
     tried = []
-    for name, address in (("mkl", _mkl_sqrt()), ("ieee", None)):
-        if name == "mkl" and address is None:
-            continue
+    for name, address in candidates:
         kernel = AdamKernel(function, name, address)
         if self_check(kernel):
-            _REASON[0] = f"on: one pass, {name} square root, bitwise torch's Adam on the probe"
+            _REASONS[only] = f"on: one pass, {name} square root, bitwise torch's Adam on the probe"
             return kernel
         tried.append(name)
-    _REASON[0] = f"off: torch's kernels round otherwise here (tried the {' and '.join(tried)} square root)"
+    _REASONS[only] = (f"off: torch's kernels round otherwise here (tried the {' and '.join(tried)} square root)"
+                  if tried else f"off: no {only} square root here")
     return None
+
+
+def rsqrt_newton_matches_torch(library: ctypes.CDLL, chunk: int = 1 << 20) -> bool:
+    """Whether the kernel's inline square root (MKL's SSE algorithm: ``rsqrtps``, one refinement) gives
+    ``torch.sqrt``'s bits here, on every float32 in [1, 4) (both exponent parities: the algorithm and
+    ``rsqrtps`` are otherwise invariant under scaling by 4), on the edges where MKL switches to IEEE's
+    sqrt (subnormals, the smallest normals, the largest finite floats, inf, nan), and on 2**20 random
+    non-negative floats of every exponent. ~2**25 square roots, ~0.1 s.
+
+    Why it is needed: ``rsqrtps`` is an approximation each CPU model defines for itself, and MKL picks
+    its kernel by CPU (its SSE kernel on AMD EPYCs, others on Intel CPUs): the algorithm was read off
+    MKL's machine code and checked on all 2**31 non-negative floats on one AMD EPYC, not on every CPU."""
+    emulate = library.fsbench_rsqrt_newton
+    emulate.restype = None
+    emulate.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
+    one, four = 0x3F800000, 0x40800000
+    ranges = [(start, min(start + chunk, four)) for start in range(one, four, chunk)]
+    ranges += [(0, 1 << 16), ((1 << 23) - (1 << 16), (1 << 23) + (1 << 16)), (0x7F7F0000, 0x7F800001),
+               (0x7FC00000, 0x7FC00010)]
+    g = torch.Generator().manual_seed(0)
+    randoms = torch.randint(0, 0x7F800000, (1 << 20,), generator=g, dtype=torch.int32)
+    for bits in [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in ranges] + [randoms]:
+        x = bits.view(torch.float32)
+        ours = torch.empty_like(x)
+        emulate(_ptr(x), _ptr(ours), x.numel())
+        if not torch.equal(ours.view(torch.int32), torch.sqrt(x).view(torch.int32)):
+            return False
+    return True
 
 
 def reason() -> str:
     """Why :func:`load` returns what it does now (``"not loaded yet"`` before the first call)."""
-    if os.environ.get("FSBENCH_NATIVE_ADAM", "1") == "0":
-        return "off: FSBENCH_NATIVE_ADAM=0"
-    return _REASON[0]
+    setting = _setting()
+    if setting == "0":
+        return f"off: {NATIVE_ENV}=0"
+    return _REASONS.get(None if setting == "1" else setting, "not loaded yet")

@@ -6,9 +6,11 @@ these tests fail if it silently stops being used; elsewhere they check that it f
 
 from __future__ import annotations
 
+import ctypes
 import platform
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -24,7 +26,9 @@ def test_the_kernel_loads_where_expected():
     kernel = adam_kernel.load()
     if EXPECTED:
         assert kernel is not None, adam_kernel.reason()
-        assert kernel.sqrt == "mkl"  # torch.sqrt is MKL's VML square root on these builds
+        # torch.sqrt is MKL's VML square root on these builds: computed inline where MKL's algorithm is
+        # reproduced on this CPU (AMD EPYCs), MKL called per block otherwise
+        assert kernel.sqrt in ("rsqrt-newton", "mkl")
         assert adam_kernel.reason().startswith("on:")
     elif kernel is None:
         assert adam_kernel.reason().startswith(("off:", "no kernel:"))
@@ -37,6 +41,36 @@ def test_the_self_check_rejects_another_rounding():
     kernel = adam_kernel.load()
     assert adam_kernel.self_check(kernel)
     assert not adam_kernel.self_check(adam_kernel.AdamKernel(kernel.function, "ieee", None))
+
+
+@pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
+@pytest.mark.parametrize("flush", [False, True])
+def test_the_inline_square_root_is_torch_sqrt_or_unused(flush):
+    """Where the kernel takes its square roots inline (MKL's SSE algorithm), they are torch.sqrt's bits on
+    random floats of every exponent, subnormals included, with and without flush-to-zero (MKL computes
+    with subnormals kept either way, and so must the kernel); where they are not, the check says so and
+    the kernel calls MKL. Either way both square roots pass the whole-Adam self-check here."""
+    kernel = adam_kernel.load()
+    library = adam_kernel._compile()
+    emulate = library.fsbench_rsqrt_newton
+    emulate.restype, emulate.argtypes = None, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
+    g = torch.Generator().manual_seed(7)
+    bits = torch.cat([torch.randint(0, 0x7F800000, (200_003,), generator=g, dtype=torch.int32),
+                      torch.randint(1, 0x00800000, (5_000,), generator=g, dtype=torch.int32)])
+    x = bits.view(torch.float32)
+    ours = torch.empty_like(x)
+    denormals = torch.set_flush_denormal(flush)
+    try:
+        emulate(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(ours.data_ptr()), x.numel())
+        same = torch.equal(ours.view(torch.int32), torch.sqrt(x).view(torch.int32))
+        matches = adam_kernel.rsqrt_newton_matches_torch(library)
+    finally:
+        torch.set_flush_denormal(denormals)
+    assert matches == (kernel.sqrt == "rsqrt-newton")
+    if matches:
+        assert same
+        assert not torch.equal(ours, torch.from_numpy(np.sqrt(x.numpy())))  # not IEEE's sqrt: MKL's bits
+    assert adam_kernel.self_check(adam_kernel.AdamKernel(kernel.function, "mkl", adam_kernel._mkl_sqrt()))
 
 
 @pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
@@ -141,3 +175,19 @@ def test_one_pass_adam_steps_what_has_a_gradient_and_falls_back_per_tensor():
         opt_ref.step()
     assert all(torch.equal(a, b) for a, b in zip(ours, ref, strict=True))
     assert ours[2].detach().equal(tensors[2]) and not opt.state[ours[2]]
+
+
+def test_the_square_root_can_be_pinned(monkeypatch):
+    """FSBENCH_NATIVE_ADAM names one square root (still checked) or is refused with the valid values."""
+    monkeypatch.setenv("FSBENCH_NATIVE_ADAM", "mkl")
+    kernel = adam_kernel.load()
+    if EXPECTED:
+        assert kernel is not None and kernel.sqrt == "mkl", adam_kernel.reason()
+        assert adam_kernel.reason() == "on: one pass, mkl square root, bitwise torch's Adam on the probe"
+    monkeypatch.setenv("FSBENCH_NATIVE_ADAM", "ieee")
+    if EXPECTED:  # torch.sqrt is MKL's here, so IEEE's sqrt fails the check and the kernel is off
+        assert adam_kernel.load() is None
+        assert adam_kernel.reason() == "off: torch's kernels round otherwise here (tried the ieee square root)"
+    monkeypatch.setenv("FSBENCH_NATIVE_ADAM", "fast")
+    with pytest.raises(ValueError, match="expected 0, 1 or one of ieee, mkl, rsqrt-newton"):
+        adam_kernel.load()
