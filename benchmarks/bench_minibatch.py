@@ -78,7 +78,7 @@ def main() -> None:
           f"{os.getloadavg()[0]:.1f}; float32 matmul peak {peak:.1f} GFLOP/s")
     adam_kernel.load()
     print(f"FlatAdam's one-pass kernel: {adam_kernel.reason()}")
-    print(f"{'B':>3s} {'m':>4s} {'fwd+bwd':>9s} {'1-pass':>9s} {'VML call':>9s} {'FlatAdam':>9s} {'Adam old':>9s} {'fused':>9s} "
+    print(f"{'B':>3s} {'m':>4s} {'fwd+bwd':>9s} {'1-pass':>9s} {'blocks':>9s} {'VML call':>9s} {'FlatAdam':>9s} {'Adam old':>9s} {'fused':>9s} "
           f"{'GB/s':>6s} {'% peak':>7s} {'ceil 21':>8s} {'ceil 7':>7s} {'Adam share':>10s} {'vs FlatAdam':>11s} "
           f"{'vs old':>7s} {'fused step':>10s}")
     for b in (int(t) for t in args.tasks.split(",")):
@@ -89,10 +89,14 @@ def main() -> None:
         one_pass = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4)
         flat = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4, native=False)
         vml_call = FlatAdam(stack.flat, stack.flat_grad, lr=1e-3, weight_decay=1e-4)
-        t_vml = float("nan")
+        t_vml = t_blocks = float("nan")
         if vml_call.kernel is not None and adam_kernel._mkl_sqrt() is not None:  # the kernel calling MKL per block
-            vml_call.kernel = adam_kernel.AdamKernel(vml_call.kernel.function, "mkl", adam_kernel._mkl_sqrt())
+            function = vml_call.kernel.function
+            vml_call.kernel = adam_kernel.AdamKernel(function, "mkl", adam_kernel._mkl_sqrt())
             t_vml = per_call(vml_call.step, args.repeats)
+            if one_pass.kernel is not None and one_pass.kernel.sqrt == "rsqrt-newton":  # its square root in block passes
+                vml_call.kernel = adam_kernel.AdamKernel(function, "rsqrt-newton-blocks", None)
+                t_blocks = per_call(vml_call.step, args.repeats)
         old = torch.optim.Adam(stack.parameters(ADAM_CHUNK), lr=1e-3, weight_decay=1e-4)
         fused = torch.optim.Adam(stack.task_parameters(), lr=1e-3, weight_decay=1e-4, fused=True)
         t_one, t_flat, t_old, t_fused = (per_call(o.step, args.repeats) for o in (one_pass, flat, old, fused))
@@ -104,13 +108,14 @@ def main() -> None:
             flops = 6 * m * weights * b
             t_mm = flops / (peak * 1e9)
             ceilings = [t_mm / (t_mm + passes * 4 * weights * b / (gbs * 1e9)) for passes in (ADAM_PASSES, ONE_PASS)]
-            print(f"{b:3d} {m:4d} {1e6 * t_step:7.0f}us {1e6 * t_one:7.0f}us {1e6 * t_vml:7.0f}us {1e6 * t_flat:7.0f}us {1e6 * t_old:7.0f}us "
+            print(f"{b:3d} {m:4d} {1e6 * t_step:7.0f}us {1e6 * t_one:7.0f}us {1e6 * t_blocks:7.0f}us {1e6 * t_vml:7.0f}us {1e6 * t_flat:7.0f}us {1e6 * t_old:7.0f}us "
                   f"{1e6 * t_fused:7.0f}us {gbs:6.1f} {100 * t_mm / (t_step + t_one):6.1f}% {100 * ceilings[0]:7.1f}% "
                   f"{100 * ceilings[1]:6.1f}% {100 * t_one / (t_step + t_one):9.0f}% "
                   f"{(t_step + t_flat) / (t_step + t_one):10.2f}x {(t_step + t_old) / (t_step + t_one):6.2f}x "
                   f"{(t_step + t_one) / (t_step + t_fused):9.2f}x")
     print("1-pass: FlatAdam with its one-pass kernel (fsbench.adam_kernel; the default where it loads; the same bits); "
-          "VML call: the one-pass kernel calling MKL's VMSSQRT_ per 2048-element block (its square root before the "
+          "blocks: the same kernel with its inline square root in block passes (rsqrt-newton-blocks, session 28's; the same "
+          "bits); VML call: the one-pass kernel calling MKL's VMSSQRT_ per 2048-element block (its square root before the "
           "inline rsqrt-newton one; the same bits); FlatAdam: the same with torch's eight kernels (native=False); Adam old: torch's Adam over "
           f"{ADAM_CHUNK}-element slices, the engine's Adam before FlatAdam (same bits); fused: torch's fused Adam over "
           "each task's tensors (other bits). % peak: the step's matmul FLOPs (6 m W per task) / (fwd+bwd + 1-pass) / "

@@ -28,7 +28,9 @@ scalar is first rounded to float32, as torch rounds a scalar for a float32 tenso
   all 2**31 non-negative floats on the AMD EPYC of session 28 (``"rsqrt-newton"``). ``rsqrtps`` is each CPU
   model's own approximation and MKL picks its kernel by CPU, so this is checked, not assumed, on every
   machine (:func:`rsqrt_newton_matches_torch`: every float in [1, 4), the edges, random floats); where it
-  fails, the kernel calls MKL (``"mkl"``), and without MKL it uses IEEE's ``sqrtf`` (``"ieee"``);
+  fails, the kernel calls MKL (``"mkl"``), and without MKL it uses IEEE's ``sqrtf`` (``"ieee"``). Where the
+  CPU has AVX and FMA, the inline square root runs in one loop with the rest of the step, in the thread's
+  own MXCSR, which gives MKL's bits there too (:data:`SQRT_KINDS` says why and how that is checked);
 - ``(root / bias_correction2_sqrt).add_(eps)`` and ``param.addcdiv_(m, denom, value=-s)``: IEEE division,
   ``param + (-s * m) / denom``.
 
@@ -73,9 +75,18 @@ those are); ``-fno-math-errno`` lets ``sqrtf`` vectorise (it sets no ``errno`` t
 VML_MODE = 0x2 | 0x140000 | 0x100
 """The mode torch passes to MKL's VML functions: ``VML_HA | VML_FTZDAZ_OFF | VML_ERRMODE_IGNORE``."""
 
-SQRT_KINDS = {"ieee": 0, "mkl": 1, "rsqrt-newton": 2}
+SQRT_KINDS = {"ieee": 0, "mkl": 1, "rsqrt-newton": 2, "rsqrt-newton-blocks": 3}
 """The kernel's square roots: IEEE's ``sqrtf``; a call of MKL's ``VMSSQRT_`` per block; MKL's SSE
-high-accuracy algorithm computed inline (:func:`rsqrt_newton_matches_torch`)."""
+high-accuracy algorithm computed inline (:func:`rsqrt_newton_matches_torch`), in one loop with the rest of
+the step where the CPU has AVX and FMA and the thread's MXCSR is the default or torch's flush-to-zero
+mode (``"rsqrt-newton"``; the block passes otherwise), or always in block passes (``"rsqrt-newton-blocks"``,
+the kernel of session 28: the fallback if the one loop failed its check, and the benchmarks' baseline).
+
+Why one loop: the block passes (moments, square roots into a buffer, update) set MXCSR twice per block,
+because MKL computes its square roots with subnormals kept while the runner flushes them in torch's own
+kernels; each ``ldmxcsr`` stalls the pipeline. The one loop computes the square root in the thread's
+mode, which gives MKL's bits there too (every operand of the refinement is a normal float for inputs
+>= 2**-100; smaller ones are recomputed with subnormals kept), so it needs no switch."""
 
 
 @dataclass(frozen=True)
@@ -238,7 +249,7 @@ _REASONS: dict[str | None, str] = {}
 
 
 NATIVE_ENV = "FSBENCH_NATIVE_ADAM"
-"""``0`` turns the kernel off; a key of :data:`SQRT_KINDS` (``mkl``, ``rsqrt-newton``, ``ieee``) allows only that
+"""``0`` turns the kernel off; a key of :data:`SQRT_KINDS` (``mkl``, ``rsqrt-newton``, ``ieee``, ...) allows only that
 square root (still checked: the kernel is off if it fails); unset, empty or ``1``: the first that passes."""
 
 
@@ -275,7 +286,9 @@ def compiled(only: str | None = None) -> AdamKernel | None:
     vml = _mkl_sqrt()
     candidates = []
     if vml is not None and library.fsbench_has_rsqrt_newton() and rsqrt_newton_matches_torch(library):
-        candidates.append(("rsqrt-newton", None))
+        if rsqrt_newton_matches_torch(library, one_loop=True):
+            candidates.append(("rsqrt-newton", None))
+        candidates.append(("rsqrt-newton-blocks", None))
     if vml is not None:
         candidates.append(("mkl", vml))
     candidates.append(("ieee", None))
@@ -293,25 +306,45 @@ def compiled(only: str | None = None) -> AdamKernel | None:
     return None
 
 
-def rsqrt_newton_matches_torch(library: ctypes.CDLL, chunk: int = 1 << 20) -> bool:
+def rsqrt_newton_matches_torch(library: ctypes.CDLL, chunk: int = 1 << 20, one_loop: bool = False) -> bool:
     """Whether the kernel's inline square root (MKL's SSE algorithm: ``rsqrtps``, one refinement) gives
     ``torch.sqrt``'s bits here, on every float32 in [1, 4) (both exponent parities: the algorithm and
     ``rsqrtps`` are otherwise invariant under scaling by 4), on the edges where MKL switches to IEEE's
     sqrt (subnormals, the smallest normals, the largest finite floats, inf, nan), and on 2**20 random
     non-negative floats of every exponent. ~2**25 square roots, ~0.1 s.
 
+    ``one_loop``: check the square root as the one-loop step computes it (in the thread's MXCSR, see
+    :data:`SQRT_KINDS`) instead, on the edges (every float below 2**-90 among them, where flushing could
+    matter) and the random floats, in both modes it runs in: with subnormals kept, and flushed to zero (there
+    without subnormal inputs, which that mode reads as zero and the step never meets). The values in [1, 4)
+    run the same instructions as the block passes' check. ~2**24 square roots.
+
     Why it is needed: ``rsqrtps`` is an approximation each CPU model defines for itself, and MKL picks
     its kernel by CPU (its SSE kernel on AMD EPYCs, others on Intel CPUs): the algorithm was read off
     MKL's machine code and checked on all 2**31 non-negative floats on one AMD EPYC, not on every CPU."""
+    one, four = 0x3F800000, 0x40800000
+    edges = [(0, 1 << 16), ((1 << 23) - (1 << 16), (1 << 23) + (1 << 16)), (0x7F7F0000, 0x7F800001),
+             (0x7FC00000, 0x7FC00010)]
+    g = torch.Generator().manual_seed(0)
+    randoms = torch.randint(0, 0x7F800000, (1 << 20,), generator=g, dtype=torch.int32)
+    if one_loop:
+        tiny = torch.randint(1 << 23, 0x12800000, (1 << 20,), generator=g, dtype=torch.int32)  # [2**-126, 2**-90)
+        samples = [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in edges] + [randoms, tiny]
+        emulate = library.fsbench_rsqrt_newton_one_loop
+        emulate.restype = None
+        emulate.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        for flush in (0, 1):
+            for bits in samples:
+                x = bits[(bits >= 1 << 23) | (bits == 0)] if flush else bits  # no subnormal reaches the flushed step
+                ours = torch.empty_like(x.view(torch.float32))
+                emulate(_ptr(x), _ptr(ours), x.numel(), flush)
+                if not torch.equal(ours.view(torch.int32), torch.sqrt(x.view(torch.float32)).view(torch.int32)):
+                    return False
+        return True
     emulate = library.fsbench_rsqrt_newton
     emulate.restype = None
     emulate.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
-    one, four = 0x3F800000, 0x40800000
-    ranges = [(start, min(start + chunk, four)) for start in range(one, four, chunk)]
-    ranges += [(0, 1 << 16), ((1 << 23) - (1 << 16), (1 << 23) + (1 << 16)), (0x7F7F0000, 0x7F800001),
-               (0x7FC00000, 0x7FC00010)]
-    g = torch.Generator().manual_seed(0)
-    randoms = torch.randint(0, 0x7F800000, (1 << 20,), generator=g, dtype=torch.int32)
+    ranges = [(start, min(start + chunk, four)) for start in range(one, four, chunk)] + edges
     for bits in [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in ranges] + [randoms]:
         x = bits.view(torch.float32)
         ours = torch.empty_like(x)

@@ -27,8 +27,9 @@ def test_the_kernel_loads_where_expected():
     if EXPECTED:
         assert kernel is not None, adam_kernel.reason()
         # torch.sqrt is MKL's VML square root on these builds: computed inline where MKL's algorithm is
-        # reproduced on this CPU (AMD EPYCs), MKL called per block otherwise
-        assert kernel.sqrt in ("rsqrt-newton", "mkl")
+        # reproduced on this CPU (AMD EPYCs; in one loop with the rest of the step, or in block passes if
+        # the one loop failed its check), MKL called per block otherwise
+        assert kernel.sqrt in ("rsqrt-newton", "rsqrt-newton-blocks", "mkl")
         assert adam_kernel.reason().startswith("on:")
     elif kernel is None:
         assert adam_kernel.reason().startswith(("off:", "no kernel:"))
@@ -59,18 +60,56 @@ def test_the_inline_square_root_is_torch_sqrt_or_unused(flush):
                       torch.randint(1, 0x00800000, (5_000,), generator=g, dtype=torch.int32)])
     x = bits.view(torch.float32)
     ours = torch.empty_like(x)
-    denormals = torch.set_flush_denormal(flush)
+    torch.set_flush_denormal(flush)
     try:
         emulate(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(ours.data_ptr()), x.numel())
         same = torch.equal(ours.view(torch.int32), torch.sqrt(x).view(torch.int32))
         matches = adam_kernel.rsqrt_newton_matches_torch(library)
     finally:
-        torch.set_flush_denormal(denormals)
-    assert matches == (kernel.sqrt == "rsqrt-newton")
+        torch.set_flush_denormal(False)  # (set_flush_denormal returns whether it is supported, not the old mode)
+    assert matches == kernel.sqrt.startswith("rsqrt-newton")
     if matches:
         assert same
         assert not torch.equal(ours, torch.from_numpy(np.sqrt(x.numpy())))  # not IEEE's sqrt: MKL's bits
     assert adam_kernel.self_check(adam_kernel.AdamKernel(kernel.function, "mkl", adam_kernel._mkl_sqrt()))
+
+
+@pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
+@pytest.mark.parametrize("flush", [False, True])
+def test_the_one_loop_is_torch_adam_with_and_without_flush(flush):
+    """The one-loop step (square root in the thread's MXCSR) and the block passes (MXCSR switched per block)
+    both give torch.optim.Adam's bits with flush-to-zero off and on -- including second moments in
+    (0, 2**-100), which the flushed one loop recomputes with subnormals kept: gradients of ~1e-17 put v
+    there, beside ordinary lanes of the same vectors."""
+    kernel = adam_kernel.load()
+    if not kernel.sqrt.startswith("rsqrt-newton"):
+        pytest.skip(f"the inline square root is not MKL's on this CPU ({adam_kernel.reason()})")
+    library = adam_kernel._compile()
+    assert library.fsbench_has_one_loop() == 1  # x86-64 CI machines have AVX and FMA
+    g = torch.Generator().manual_seed(5)
+    n = 4099
+    start = torch.randn(n, generator=g) * 0.05
+    scale = torch.where(torch.rand(n, generator=g) < 0.5, 1e-17, 1e-3)
+    torch.set_flush_denormal(flush)
+    try:
+        assert adam_kernel.rsqrt_newton_matches_torch(library, one_loop=True)
+        for sqrt in ("rsqrt-newton", "rsqrt-newton-blocks"):
+            assert adam_kernel.self_check(adam_kernel.AdamKernel(kernel.function, sqrt, None))
+            ours = [start.clone(), torch.empty(n), torch.zeros(n), torch.zeros(n)]
+            ref = start.clone().requires_grad_()
+            adam = torch.optim.Adam([ref], lr=1e-3, foreach=False)  # no decay: it would swamp the tiny gradients
+            tiny = 0
+            for step in range(1, 6):
+                gr = torch.randn(n, generator=g) * scale
+                ours[1].copy_(gr)
+                ref.grad = gr.clone()
+                adam_kernel.AdamKernel(kernel.function, sqrt, None).step(*ours, 1e-3, (0.9, 0.999), 1e-8, 0.0, step)
+                adam.step()
+                assert torch.equal(ours[0], ref.detach()) and torch.equal(ours[3], adam.state[ref]["exp_avg_sq"])
+                tiny += int(((ours[3] > 0) & (ours[3] < 2.0 ** -100)).sum())
+            assert tiny > 1000  # the recomputed lanes were there
+    finally:
+        torch.set_flush_denormal(False)
 
 
 @pytest.mark.skipif(not EXPECTED, reason="needs the kernel (Linux x86-64, torch with MKL, cc)")
@@ -81,7 +120,7 @@ def test_flat_adam_native_equals_torch_kernels_over_many_steps(betas):
     n = 3 * 69_123
     g = torch.Generator().manual_seed(3)
     start = torch.randn(n, generator=g) * 0.05
-    denormals = torch.set_flush_denormal(True)
+    torch.set_flush_denormal(True)
     try:
         opts = []
         for native in (True, False):
@@ -96,7 +135,7 @@ def test_flat_adam_native_equals_torch_kernels_over_many_steps(betas):
                 grad.copy_(gr)
                 opt.update()
     finally:
-        torch.set_flush_denormal(denormals)
+        torch.set_flush_denormal(False)
     (a, fa, _), (b, fb, _) = opts
     assert torch.equal(fa, fb)
     assert all(torch.equal(x, y) for x, y in zip(a._moments, b._moments, strict=True))
