@@ -2,7 +2,7 @@
 
 Runs :func:`fsbench.runner.run` twice on the same data home (rollouts already cached: regenerate them
 first with one run, or ``fsbench data build``), once with ``RunConfig(batch=False)`` (one cell at a
-time, the one-task path) and once with batching on (:func:`fsbench.cells.batch_cells`, the
+time, the one-task path) and once with batching on (:func:`fsbench.cells.pool_cells`, the
 methods' ``adapt_batch``), each into a fresh results store and a fresh pretraining cache, then
 checks that both stored bitwise the same query losses and prints the two wall times, their ratio
 and the load average before each run (the machine may be shared).

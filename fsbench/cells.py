@@ -1,7 +1,8 @@
 """Cells from planning to storage: the data a run reads, error cells, and how cells are batched into tasks.
 
 The unit of work and of storage is the cell (:class:`fsbench.results.CellKey`: method, suite, env,
-fold, variant, shots, seed). The runner plans cells, groups them into worker tasks (:func:`batch_cells`),
+fold, variant, shots, seed). The runner plans cells, groups them into worker tasks (:func:`batch_cells`;
+:func:`pool_cells` across the pretrained states of one batch-adaptable method),
 evaluates them (:func:`fsbench.runner.evaluate_cells`, the one place a cell is evaluated) and
 stores each :class:`fsbench.results.CellResult` as its task ends; the pytest plugin and the gate go
 through the same functions. A cell that cannot be evaluated (its pretraining failed, its worker
@@ -151,8 +152,68 @@ def batch_cells(cells: Sequence[CellKey], *, batchable: bool, cell_bytes: Mappin
     return tasks
 
 
+def pool_cells(jobs: Iterable[tuple[Any, Sequence[CellKey]]], *, by_shots: bool, cell_bytes: Mapping[int, int],
+               budget_bytes: int = DEFAULT_BATCH_BYTES, max_cells: int = MAX_BATCH_CELLS,
+               ) -> list[tuple[tuple[Any, tuple[CellKey, ...]], ...]]:
+    """Split the cells of *several* pretrained states of one batch-adaptable method (one env, one config:
+    e.g. its seeds and folds) into worker tasks that adapt them together.
+
+    Why: a batch is the cells of one sample count (:func:`fsbench.batched.fit_batch` stacks tasks of
+    equal size), and one pretrained state has only its variants' cells at each K: 3-4 in mini. At protocol
+    2's minibatch 8 a batched step costs ~200 us per task at 4 tasks and ~150-170 at 8-12 on the CPUs
+    measured (``python benchmarks/bench_minibatch.py``), so pooling the seeds' cells gives the stacked
+    kernels 9-12 tasks. The stored numbers do not change: each task's arithmetic is its own (the
+    batched path is bitwise the one-cell path whatever the batch holds, ``tests/test_runner.py``).
+
+    ``jobs`` pairs each pretrained state (any hashable, the runner's ``PretrainJob``) with its cells.
+    With ``by_shots`` a task is the cells of one K across all states and variants, so a task's cells form
+    one stacked batch (used when the cells measure no rewards: a variant's data are then cheap to load
+    in several tasks); otherwise the cells of one (state, variant) stay in one task, as in
+    :func:`batch_cells` (its target's reward blocks are computed once). Either way within ``budget_bytes``
+    and ``max_cells``. Each task is ``((state, cells of that state), ...)``; the runner orders tasks
+    largest first (:func:`task_cost`) so that the workers end together.
+    """
+    pieces: dict[Any, list[tuple[Any, CellKey]]] = {}
+    for job, keys in jobs:
+        for key in keys:
+            piece = key.shots if by_shots else (job, key.env, key.variant)
+            pieces.setdefault(piece, []).append((job, key))
+    order = sorted(pieces, key=lambda piece: piece) if by_shots else list(pieces)
+    chunks: list[list[tuple[Any, CellKey]]] = []
+    current: list[tuple[Any, CellKey]] = []
+    used = 0
+    for piece in order:
+        cells = pieces[piece]
+        units = [[c] for c in cells] if by_shots else [cells]  # what may be split across tasks
+        if by_shots and current:  # one K per task
+            chunks.append(current)
+            current, used = [], 0
+        for unit in units:
+            need = sum(cell_bytes[k.shots] for _, k in unit)
+            if current and (used + need > budget_bytes or len(current) + len(unit) > max_cells):
+                chunks.append(current)
+                current, used = [], 0
+            current.extend(unit)
+            used += need
+    if current:
+        chunks.append(current)
+    tasks = []
+    for chunk in chunks:
+        by_job: dict[Any, list[CellKey]] = {}
+        for job, key in chunk:
+            by_job.setdefault(job, []).append(key)
+        tasks.append(tuple((job, tuple(keys)) for job, keys in by_job.items()))
+    return tasks
+
+
+def task_cost(keys: Iterable[CellKey]) -> int:
+    """A task's rough cost in support trajectories: a cell's adaptation grows with its K, and predicting
+    its query costs about one trajectory's worth. For ordering tasks largest first."""
+    return sum(k.shots + 1 for k in keys)
+
+
 __all__ = [
     "CONTENT_FILES", "DEFAULT_BATCH_BYTES", "MAX_BATCH_CELLS", "DatasetIdentity", "adapt_batch_bytes", "batch_cells",
     "content_hash",
-    "dataset_identity", "error_cell", "error_text", "units_of",
+    "dataset_identity", "error_cell", "error_text", "pool_cells", "task_cost", "units_of",
 ]

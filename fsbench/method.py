@@ -248,8 +248,11 @@ class BatchAdaptable(Method, Protocol):
       would (same parameters; bitwise, or to float rounding where the batched kernels round
       differently), for supports of any sizes (one batch may mix K = 1 and K = 50).
     - ``cls.predict_batch(methods, obs)`` returns ``[methods[i].predict(obs[i]) ...]`` (queries of any lengths).
-    - Every method in a batch is a copy of one pretrained method with one config; a method that
-      cannot batch a given set raises ``ValueError`` and the caller adapts one task at a time.
+    - Every method in a batch is a copy of a pretrained method of this class with one config, not
+      necessarily of the same pretrained state: the runner pools the cells of a method's seeds and
+      folds of one env (:func:`fsbench.cells.pool_cells`), so ``methods[i]`` must be adapted from its
+      own state. A method that cannot batch a given set raises ``ValueError`` and the caller adapts one
+      task at a time.
 
     :func:`fsbench.batched.adapt_many` / :func:`fsbench.batched.predict_many` dispatch to these when
     a class has both, and to ``adapt`` / ``predict`` otherwise.

@@ -7,15 +7,17 @@ both run by the same backends as the dataset builder (:mod:`fsbench.backends`):
    gets a :class:`~fsbench.method.PretrainContext` and the pretrained object is cached on disk
    (keyed by method, config hash, dataset hash, env, fold, seed, device; checksummed safetensors or
    pickle, see :mod:`fsbench.pretrain_cache`), so reruns skip it.
-2. **evaluate** a batch of cells of one pretrained method (:func:`evaluate_cells`, the one place a
+2. **evaluate** a batch of cells of one pretrained method (:func:`evaluate_cells` for one pretrained
+   state, :func:`evaluate_pooled` for several of one method: the one place a
    cell is evaluated; the pytest plugin and the gate use it too): for each cell, a deep copy of the
    pretrained method is adapted on the cell's K-shot support (empty at K = 0) and predicts the query
    actions. The harness computes the query loss (MSE over all query steps and action dims), the
    adapt wall time and, when ``episodes > 0``, the adapted policy's mean return over ``episodes``
    1000-step blocks (reset when an episode ends, deterministic actions) next to the target policy's
    return on the same seeds. A method implementing :class:`fsbench.method.BatchAdaptable` gets
-   several variants' cells per task (within :attr:`RunConfig.batch_bytes`, see
-   :func:`fsbench.cells.batch_cells`), adapted and predicted together through
+   its cells pooled across its seeds and folds of one env, one K per task when no rewards are measured
+   (within :attr:`RunConfig.batch_bytes`, see :func:`fsbench.cells.pool_cells`), tasks ordered largest
+   first, adapted and predicted together through
    :func:`fsbench.batched.adapt_many` / :func:`fsbench.batched.predict_many`: on the CPU the stored
    numbers are bitwise the one-cell path's (``tests/test_runner.py``), and a batch that raises is
    redone one cell at a time on fresh copies, so each error lands on its own cell. Other methods get
@@ -73,6 +75,8 @@ from fsbench.cells import (
     dataset_identity,
     error_cell,
     error_text,
+    pool_cells,
+    task_cost,
     units_of,
 )
 from fsbench.errors import DataError, FsbenchError, UnknownNameError
@@ -103,8 +107,8 @@ class RunConfig:
     backend: str = "local"
     address: str | None = None
     timeout: float | None = None
-    """Seconds one task may run (a pretraining, or one batch of cells: one variant's shots, or several
-    variants' for a batch-adaptable method; see :func:`fsbench.cells.batch_cells`) before its
+    """Seconds one task may run (a pretraining, or one batch of cells: one variant's shots, or one K of
+    several seeds and variants for a batch-adaptable method; see :func:`fsbench.cells.pool_cells`) before its
     worker is killed and its cells are recorded as errors; None or 0: no limit. ``fsbench run --timeout``
     defaults to :data:`DEFAULT_TASK_TIMEOUT_S`."""
     device: str = "cpu"
@@ -119,8 +123,8 @@ class RunConfig:
     names the method, its config hash and the data, not the method's code: the regression gate
     (:mod:`fsbench.gate`) passes a fresh directory so an edited ``pretrain`` is never masked by a cache."""
     batch: bool = True
-    """Adapt the cells of one pretrained state together when the method implements
-    :class:`fsbench.method.BatchAdaptable` (``--no-batch-cells``: one cell at a time). The stored numbers
+    """Adapt cells together when the method implements :class:`fsbench.method.BatchAdaptable`, pooled
+    across its seeds and folds of one env (``--no-batch-cells``: one cell at a time). The stored numbers
     are the same either way (bitwise on the CPU); only the wall time differs."""
     batch_bytes: int | None = None
     """Memory budget of one batched task (default :data:`fsbench.cells.DEFAULT_BATCH_BYTES`)."""
@@ -455,19 +459,21 @@ def _evaluate_one(pretrained: Any, cell: _Cell, episodes: int, steps: int, suite
         return error_cell(cell.key, error_text(exc), run_id, config_hash, started)
 
 
-def _evaluate_batch(pretrained: Any, cells: list[_Cell], episodes: int, steps: int, suite: str, run_id: str,
-                    config_hash: str) -> dict[CellKey, CellResult]:
-    """The batched path: one deep copy per cell, adapted together (:func:`fsbench.batched.adapt_many`) and
-    predicting together. Returns the cells that came out right; a batch that raises returns none, and a
-    cell whose predictions fail the checks is left out, so the caller redoes them one at a time and
-    their errors are the one-task path's, attributed to their own cells. ``adapt_time_s`` is each
-    cell's share of the batch's adaptation time."""
+def _evaluate_batch(todo: list[tuple[Any, str, _Cell]], episodes: int, steps: int, suite: str,
+                    run_id: str) -> dict[CellKey, CellResult]:
+    """The batched path over ``(pretrained state, config hash, cell)`` entries (one method; one or several
+    of its pretrained states): one deep copy per cell, adapted together
+    (:func:`fsbench.batched.adapt_many`) and predicting together. Returns the cells that came out right; a
+    batch that raises returns none, and a cell whose predictions fail the checks is left out, so the
+    caller redoes them one at a time and their errors are the one-task path's, attributed to their own
+    cells. ``adapt_time_s`` is each cell's share of the batch's adaptation time."""
     from fsbench.batched import adapt_many, predict_many
 
     started = time.time()
+    cells = [cell for _, _, cell in todo]
     try:
         with plugin_code():
-            methods = [copy.deepcopy(pretrained) for _ in cells]
+            methods = [copy.deepcopy(pretrained) for pretrained, _, _ in todo]
         t0 = time.perf_counter()
         with plugin_code():
             adapt_many(methods, [c.support for c in cells])
@@ -479,7 +485,7 @@ def _evaluate_batch(pretrained: Any, cells: list[_Cell], episodes: int, steps: i
     except Exception:  # noqa: BLE001 - redone one cell at a time, which attributes the error
         return {}
     out = {}
-    for cell, method, pred in zip(cells, methods, preds, strict=True):
+    for (_, config_hash, cell), method, pred in zip(todo, methods, preds, strict=True):
         try:
             checked = _check_actions(pred, len(cell.q_obs), cell.variant.act_space)
             out[cell.key] = _scored(cell, method, checked, adapt_time, episodes, steps, suite, run_id, config_hash,
@@ -504,27 +510,39 @@ def evaluate_cells(job: PretrainJob, cells: Sequence[CellKey], cache_path: str, 
     that raises, or a cell whose actions fail the checks, is redone one cell at a time on fresh copies.
     A cell whose method raises or returns bad actions is an error cell; the run goes on.
     """
+    return evaluate_pooled([(job, tuple(cells), cache_path)], suite_name, store_root, episodes, run_id, batch)
+
+
+def evaluate_pooled(parts: Sequence[tuple[PretrainJob, Sequence[CellKey], str]], suite_name: str,
+                    store_root: str | None = None, episodes: int = 0, run_id: str = "",
+                    batch: bool = True) -> list[CellResult]:
+    """:func:`evaluate_cells` for the cells of several pretrained states of one method at once: ``parts``
+    are ``(job, its cells, its cache entry)``; the cells of all parts are adapted and predicted as one
+    batch (for a batch-adaptable method), each on a copy of its own job's pretrained state, and
+    returned in order, each with its job's config hash. The runner's worker task when it pools a
+    method's seeds and folds (:func:`fsbench.cells.pool_cells`); one part is :func:`evaluate_cells`."""
     from fsbench.batched import batch_adaptable
 
     worker_torch_settings()
     suite = get_suite(suite_name, store_root)
     store = Store(suite, store_root)
-    pretrained = pretrain_cache.load(Path(cache_path), name=job.method, config_hash=job.config_hash)
-    variants: dict[str, _Variant] = {}
-    todo = []
-    for key in cells:
-        vkey = f"{key.env}/{key.variant}"
-        if vkey not in variants:
-            variants[vkey] = _load_variant(store, suite.unit(vkey), job, episodes)
-        todo.append(_cell(suite, key, variants[vkey]))
-    steps = suite.evaluation.steps
-    args = (episodes, steps, suite.name, run_id, job.config_hash)
+    todo: list[tuple[Any, str, _Cell]] = []
+    for job, cells, cache_path in parts:
+        pretrained = pretrain_cache.load(Path(cache_path), name=job.method, config_hash=job.config_hash)
+        variants: dict[str, _Variant] = {}
+        for key in cells:
+            vkey = f"{key.env}/{key.variant}"
+            if vkey not in variants:
+                variants[vkey] = _load_variant(store, suite.unit(vkey), job, episodes)
+            todo.append((pretrained, job.config_hash, _cell(suite, key, variants[vkey])))
+    args = (episodes, suite.evaluation.steps, suite.name, run_id)
     done: dict[CellKey, CellResult] = {}
     with plugin_code():
-        batchable = batch_adaptable(type(pretrained))
+        batchable = len({type(t[0]) for t in todo}) == 1 and batch_adaptable(type(todo[0][0])) if todo else False
     if batch and len(todo) > 1 and batchable:
-        done = _evaluate_batch(pretrained, todo, *args)
-    return [done[c.key] if c.key in done else _evaluate_one(pretrained, c, *args) for c in todo]
+        done = _evaluate_batch(todo, *args)
+    return [done[c.key] if c.key in done else _evaluate_one(pretrained, c, *args, config_hash)
+            for pretrained, config_hash, c in todo]
 
 
 # ------------------------------------------------------------------------------------------ driver
@@ -657,27 +675,30 @@ def describe_method(name: str, overrides: dict[str, str], policy: Policy | None)
 
 
 def in_worker(fn: Any, policy: Policy | None, *args: Any) -> Any:
-    """Run the task ``fn(*args)`` (:func:`pretrain_task` or :func:`evaluate_task`, whose first argument is
-    the job) as the runner's workers do: :func:`worker_torch_settings`, and the integrity ``policy``
-    (:mod:`fsbench.sandbox`) applied to the method's code, including its module's import."""
+    """Run the task ``fn(*args)`` (:func:`pretrain_task`, whose first argument is the job, or
+    :func:`evaluate_pooled`, whose first is ``(job, cells, cache entry)`` parts) as the runner's workers
+    do: :func:`worker_torch_settings`, and the integrity ``policy`` (:mod:`fsbench.sandbox`) applied to
+    the method's code, including its module's import."""
     from fsbench.registry import load_method
 
     worker_torch_settings()
+    job = args[0] if isinstance(args[0], PretrainJob) else args[0][0][0]
     with enforcing(policy):
         with plugin_code():
-            load_method(args[0].method)
+            load_method(job.method)
         return fn(*args)
 
 
-def integrity_policy(store: Store, results: Path, cache_root: Path, cache_dir: Path) -> Policy:
+def integrity_policy(store: Store, results: Path, cache_root: Path, *cache_dirs: Path) -> Policy:
     """What a method may not open while its code runs: the data home's suites and pretraining caches, this
     suite's store roots (every variant's files, its query trajectories included), the pretraining cache
-    (other jobs' pretrained states) and the results store; its own ``cache_dir`` excepted. What it is
+    (other jobs' pretrained states) and the results store; its own ``cache_dirs`` excepted (one per job
+    of the task: a pooled task, :func:`evaluate_pooled`, holds one method's seeds and folds). What it is
     given, the harness reads for it. (The rest of the data home, e.g. the generated variant XMLs that
     ``gym.make`` of an fsbench env reads, stays open.)"""
     home = data_home()
     return policy_for(deny=[home / "suites", home / "pretrained", *store.read_roots, cache_root], deny_files=[results],
-                      allow=[cache_dir])
+                      allow=list(cache_dirs))
 
 def run(config: RunConfig, progress: bool = True) -> dict[str, Any]:
     """Run the grid of ``config``; returns a summary (cells done/skipped/failed, wall time, run ids, the
@@ -829,11 +850,18 @@ def _run(config: RunConfig, progress: bool, state: _RunState) -> dict[str, Any]:
 
 
 def _execute(config: RunConfig, p: RunPlan, state: _RunState, cache_root: Path, cache_of: dict[PretrainJob, str],
-             fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None) -> tuple[list[Any], dict[int, str]]:
-    """Every task runs in a worker (never here), under the integrity policy of its job (``task[0]``)."""
-    policies = {job: integrity_policy(p.store, config.results, cache_root, Path(cache_of[job]).with_suffix(".d"))
-                for job in {t[0] for t in tasks}}
-    return state.map(in_worker, [(fn, policies[t[0]], *t) for t in tasks], poll, on_done)
+             fn: Any, tasks: list[tuple[Any, ...]], poll: Any = None, on_done: Any = None,
+             jobs_of: Any = None) -> tuple[list[Any], dict[int, str]]:
+    """Every task runs in a worker (never here), under the integrity policy of its jobs (``jobs_of(task)``,
+    default ``[task[0]]``): each job's own cache directory open, the rest of the cache closed."""
+    jobs_of = jobs_of or (lambda task: [task[0]])
+    policies = {}
+    for t in tasks:
+        jobs = tuple(jobs_of(t))
+        if jobs not in policies:
+            policies[jobs] = integrity_policy(p.store, config.results, cache_root,
+                                              *[Path(cache_of[job]).with_suffix(".d") for job in jobs])
+    return state.map(in_worker, [(fn, policies[tuple(jobs_of(t))], *t) for t in tasks], poll, on_done)
 
 
 def _cache_root(config: RunConfig, suite: Suite) -> Path:
@@ -901,25 +929,38 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
     max_cells = max(1, min(MAX_BATCH_CELLS, math.ceil(total / max(1, config.workers))))
     dims = _env_dims({job.env for job in todo})
     budget = config.batch_bytes or DEFAULT_BATCH_BYTES
-    tasks: list[tuple[Any, ...]] = []
+    pieces: list[tuple[tuple[PretrainJob, tuple[CellKey, ...]], ...]] = []
+    pools: dict[tuple[str, str, str], list[tuple[PretrainJob, list[CellKey]]]] = {}
     for job, keys in todo.items():
-        obs_dim, act_dim = dims[job.env]
+        if config.batch and p.methods[job.method].batchable:  # pooled below, across seeds and folds
+            pools.setdefault((job.method, job.env, job.config_hash), []).append((job, keys))
+            continue
+        for batch in batch_cells(keys, batchable=False, cell_bytes={}):
+            pieces.append(((job, batch),))
+    for (_, env, _), jobs in pools.items():
+        obs_dim, act_dim = dims[env]
         cell_bytes = {k: adapt_batch_bytes(obs_dim, act_dim, k * p.suite.rollouts.steps, 1) for k in config.shots}
-        for batch in batch_cells(keys, batchable=config.batch and p.methods[job.method].batchable, cell_bytes=cell_bytes,
-                                 budget_bytes=budget, max_cells=max_cells):
-            tasks.append((job, batch, cache_of[job], p.suite.name, config.store_root, config.episodes, run_ids[job.method],
-                          config.batch))
+        pieces += pool_cells(jobs, by_shots=config.episodes == 0, cell_bytes=cell_bytes, budget_bytes=budget,
+                             max_cells=max_cells)
+    pieces.sort(key=lambda task: -task_cost(k for _, keys in task for k in keys))  # largest first: workers end together
+    tasks = [(tuple((job, keys, cache_of[job]) for job, keys in task), p.suite.name, config.store_root, config.episodes,
+              run_ids[task[0][0].method], config.batch) for task in pieces]
     bar = _bar(progress, total, "cells")
 
     def on_done(i: int, cells: list[CellResult] | None, error: str | None) -> None:
-        job, keys = tasks[i][:2]
+        parts = tasks[i][0]
         if cells is None:  # the task itself died (its worker crashed or timed out, an unpicklable pretrained state)
-            cells = [error_cell(k, _task_failure(error), run_ids[job.method], job.config_hash) for k in keys]
-        store(cells, job)
+            cells = [error_cell(k, _task_failure(error), run_ids[job.method], job.config_hash)
+                     for job, keys, _ in parts for k in keys]
+        at = 0
+        for job, keys, _ in parts:  # each job's cells carry its data hash
+            store(cells[at:at + len(keys)], job)
+            at += len(keys)
         if bar is not None:
             _update(bar, bar.n + len(cells))
 
-    _execute(config, p, state, _cache_root(config, p.suite), cache_of, evaluate_cells, tasks, on_done=on_done)
+    _execute(config, p, state, _cache_root(config, p.suite), cache_of, evaluate_pooled, tasks, on_done=on_done,
+             jobs_of=lambda task: [job for job, _, _ in task[0]])
     if bar:
         bar.close()
 
@@ -979,6 +1020,7 @@ __all__ = [
     "RunPlan",
     "ensure_data",
     "evaluate_cells",
+    "evaluate_pooled",
     "in_worker",
     "integrity_policy",
     "plan",

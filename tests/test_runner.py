@@ -488,6 +488,61 @@ def test_batched_cells_store_the_one_task_numbers(reference: Path, built_tiny: A
     assert together == alone
 
 
+def test_pool_cells_puts_one_k_of_every_seed_in_a_task() -> None:
+    """Without rewards a pooled task is one K across every pretrained state and variant (one stacked batch
+    of 4 here, not 2); with rewards a (state, variant)'s cells stay together; budgets still split tasks."""
+    from fsbench.cells import pool_cells, task_cost
+
+    jobs = [(f"seed{s}", sorted(grid(("finetune",), TWO_VARIANTS, SHOTS, 2), key=str)) for s in range(2)]
+    jobs = [(name, [k for k in keys if k.seed == s]) for s, (name, keys) in enumerate(jobs)]
+    every = {(name, k) for name, keys in jobs for k in keys}
+    nbytes = dict.fromkeys(SHOTS, 1)
+    tasks = pool_cells(jobs, by_shots=True, cell_bytes=nbytes)
+    assert len(tasks) == len(SHOTS)
+    for task in tasks:
+        keys = [k for _, ks in task for k in ks]
+        assert len(keys) == 4 and len({k.shots for k in keys}) == 1 and {name for name, _ in task} == {"seed0", "seed1"}
+        assert all(k.seed == int(name[-1]) for name, ks in task for k in ks)
+    assert {(name, k) for task in tasks for name, ks in task for k in ks} == every
+    assert [len(t) for t in pool_cells(jobs, by_shots=True, cell_bytes=nbytes, max_cells=3)] == [2, 1] * len(SHOTS)
+    with_rewards = pool_cells(jobs, by_shots=False, cell_bytes=nbytes, max_cells=6)
+    assert {(name, k) for task in with_rewards for name, ks in task for k in ks} == every
+    for task in with_rewards:  # whole (state, variant) pieces: every K of a variant in the task that has it
+        for name, ks in task:
+            for v in {k.variant for k in ks}:
+                assert sorted(k.shots for k in ks if k.variant == v) == list(SHOTS)
+    assert task_cost(k for _, ks in tasks[-1] for k in ks) == 4 * (SHOTS[-1] + 1)
+
+
+def test_pooled_seeds_store_the_one_task_numbers(built_tiny: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two seeds of Fine-Tuning are pooled into tasks of one K (both seeds' pretrained states in one
+    batch); the stored numbers are bitwise those of the one-cell path, each cell with its own data hash."""
+    from fsbench import runner
+
+    monkeypatch.setenv("FSBENCH_HOME", str(tmp_path / "home"))
+    seen: list[Any] = []
+    original = runner.pool_cells
+
+    def spy(*args: Any, **kw: Any) -> Any:  # the driver's planning of the tasks (the tasks run in workers)
+        seen.extend(original(*args, **kw))
+        return seen[-len(SHOTS):]
+
+    pooled = tmp_path / "pooled.sqlite"
+    monkeypatch.setattr(runner, "pool_cells", spy)
+    summary = run(config(built_tiny.root, pooled, ("finetune",), seeds=2), progress=False)
+    monkeypatch.undo()
+    with ResultsStore(pooled, create=False) as store:
+        assert (summary["ok"], summary["error"]) == (12, 0), [c.error for c in store.cells()][:2]
+    assert [len(task) for task in seen] == [2] * len(SHOTS)  # one task per K, both seeds in each
+    monkeypatch.setenv("FSBENCH_HOME", str(tmp_path / "home"))
+    one = tmp_path / "one.sqlite"
+    summary = run(config(built_tiny.root, one, ("finetune",), seeds=2, batch=False), progress=False)
+    assert (summary["ok"], summary["error"]) == (12, 0)
+    assert _stored(pooled) == _stored(one)
+    with ResultsStore(pooled, create=False) as a, ResultsStore(one, create=False) as b:
+        assert {c.key: c.data_hash for c in a.cells()} == {c.key: c.data_hash for c in b.cells()}
+
+
 class _Faulty(FineTuning):
     """Fine-Tuning whose batched path breaks: ``adapt_batch`` raises when a batch holds a 2-shot support,
     ``adapt`` refuses 2-shot supports too, and ``predict`` returns a wrong shape once adapted on 1 shot."""

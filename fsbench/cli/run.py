@@ -108,13 +108,14 @@ def _check_output_paths(results: Path) -> Path:
 @click.option("--force", is_flag=True, help="Redo cells that are already in the results store.")
 @click.option("--timeout", default=DEFAULT_TASK_TIMEOUT_S, show_default=True, type=click.FloatRange(min=0),
               metavar="SECONDS",
-              help="Time limit of one task (a pretraining, or one batch of cells: a variant's shots, or several "
-                   "variants' for a batch-adaptable method): a task "
+              help="Time limit of one task (a pretraining, or one batch of cells: a variant's shots, or one K of "
+                   "several seeds and variants for a batch-adaptable method): a task "
                    "that runs longer is killed and its cells are recorded as errors; 0: no limit.")
 @click.option("--root", default=None, help="Data root of the suite (default: the data home / shipped data).")
 @click.option("--batch-cells/--no-batch-cells", "batch", default=True, show_default=True,
-              help="Adapt the cells of one pretrained state together (methods implementing BatchAdaptable); the "
-                   "stored numbers are the same either way, --no-batch-cells adapts one cell at a time.")
+              help="Adapt cells together, pooled across a method's seeds and folds of one env (methods "
+                   "implementing BatchAdaptable); the stored numbers are the same either way, --no-batch-cells "
+                   "adapts one cell at a time.")
 @click.option("--batch-memory", "batch_memory", default=None, type=click.IntRange(min=1), metavar="MIB",
               help="Memory budget of one batched task in MiB (default: 1024).")
 def run(methods: str, shots: str, suite: str, envs: str | None, variants: str | None, seeds: int, episodes: int,

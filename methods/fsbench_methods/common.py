@@ -161,7 +161,7 @@ class PolicyMethod:
         schedules = {m.config.adaptation() for m in methods}
         if len(schedules) != 1:
             raise ValueError(f"{cls.__name__}.adapt_batch: the methods have {len(schedules)} different adaptation "
-                             "configs; batch copies of one pretrained method only")
+                             "configs; batch copies of pretrained methods of one config only")
         for method, support in zip(methods, supports, strict=True):
             method.prepare_adaptation(support)
         results = fit_batch([m.network for m in methods], [s.obs for s in supports], [s.actions for s in supports],
