@@ -132,7 +132,7 @@ static inline vf rsqrt_newton_thread_mode(vf x, unsigned int csr, int flush) {
  * flush-to-zero, no denormals-are-zero, round to nearest) whatever the thread's setting (the runner
  * flushes denormals: torch.set_flush_denormal), and restores the thread's MXCSR afterwards. */
 static void rsqrt_newton_block(const float *a, float *r, int n) {
-    const unsigned int csr = _mm_getcsr(), wanted = (csr & 0xffff003fu) | 0x1f80u;
+    const unsigned int csr = _mm_getcsr(), wanted = (csr & 0xffff003fu) | CSR_DEFAULT;
     if (wanted != csr) _mm_setcsr(wanted);
     int i = 0;
     for (; i + LANES <= n; i += LANES) VSTORE(r + i, rsqrt_newton(VLOAD(a + i)));

@@ -284,16 +284,20 @@ def compiled(only: str | None = None) -> AdamKernel | None:
     function.argtypes = [ctypes.c_void_p] * 4 + [ctypes.c_size_t] + [ctypes.c_float] * 7 + [
         ctypes.c_int, ctypes.c_void_p, ctypes.c_longlong]
     vml = _mkl_sqrt()
+    def wanted(name: str) -> bool:
+        return only in (None, name)
+
     candidates = []
-    if vml is not None and library.fsbench_has_rsqrt_newton() and rsqrt_newton_matches_torch(library):
-        if rsqrt_newton_matches_torch(library, one_loop=True):
+    if (vml is not None and (wanted("rsqrt-newton") or wanted("rsqrt-newton-blocks"))
+            and library.fsbench_has_rsqrt_newton() and rsqrt_newton_matches_torch(library)):
+        if wanted("rsqrt-newton") and rsqrt_newton_matches_torch(library, one_loop=True):
             candidates.append(("rsqrt-newton", None))
-        candidates.append(("rsqrt-newton-blocks", None))
-    if vml is not None:
+        if wanted("rsqrt-newton-blocks"):
+            candidates.append(("rsqrt-newton-blocks", None))
+    if vml is not None and wanted("mkl"):
         candidates.append(("mkl", vml))
-    candidates.append(("ieee", None))
-    if only is not None:
-        candidates = [(name, address) for name, address in candidates if name == only]
+    if wanted("ieee"):
+        candidates.append(("ieee", None))
     tried = []
     for name, address in candidates:
         kernel = AdamKernel(function, name, address)
@@ -330,28 +334,37 @@ def rsqrt_newton_matches_torch(library: ctypes.CDLL, chunk: int = 1 << 20, one_l
     if one_loop:
         tiny = torch.randint(1 << 23, 0x12800000, (1 << 20,), generator=g, dtype=torch.int32)  # [2**-126, 2**-90)
         samples = [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in edges] + [randoms, tiny]
-        emulate = library.fsbench_rsqrt_newton_one_loop
-        emulate.restype = None
-        emulate.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-        for flush in (0, 1):
-            for bits in samples:
-                x = bits[(bits >= 1 << 23) | (bits == 0)] if flush else bits  # no subnormal reaches the flushed step
-                ours = torch.empty_like(x.view(torch.float32))
-                emulate(_ptr(x), _ptr(ours), x.numel(), flush)
-                if not torch.equal(ours.view(torch.int32), torch.sqrt(x.view(torch.float32)).view(torch.int32)):
-                    return False
-        return True
-    emulate = library.fsbench_rsqrt_newton
-    emulate.restype = None
-    emulate.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
-    ranges = [(start, min(start + chunk, four)) for start in range(one, four, chunk)] + edges
-    for bits in [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in ranges] + [randoms]:
-        x = bits.view(torch.float32)
-        ours = torch.empty_like(x)
-        emulate(_ptr(x), _ptr(ours), x.numel())
-        if not torch.equal(ours.view(torch.int32), torch.sqrt(x).view(torch.int32)):
-            return False
+        modes = [False, True]
+    else:
+        ranges = [(start, min(start + chunk, four)) for start in range(one, four, chunk)] + edges
+        samples = [torch.arange(lo, hi, dtype=torch.int32) for lo, hi in ranges] + [randoms]
+        modes = [False]
+    for flush in modes:
+        for bits in samples:
+            x = (bits[(bits >= 1 << 23) | (bits == 0)] if flush else bits).view(torch.float32)  # no subnormal reaches the flushed step
+            ours = emulated_sqrt(library, x, one_loop=one_loop, flush=flush)
+            if not torch.equal(ours.view(torch.int32), torch.sqrt(x).view(torch.int32)):
+                return False
     return True
+
+
+def emulated_sqrt(library: ctypes.CDLL, x: torch.Tensor, one_loop: bool = False, flush: bool = False) -> torch.Tensor:
+    """The kernel's inline square root of the contiguous float32 CPU tensor ``x``, as the block passes compute
+    it (``fsbench_rsqrt_newton``: MXCSR set per block, whatever the thread's) or, with ``one_loop``, as the
+    one-loop step does (``fsbench_rsqrt_newton_one_loop``, in the flushed mode if ``flush``, else the default).
+    For the checks against ``torch.sqrt`` (:func:`rsqrt_newton_matches_torch`, ``tools/check_inline_sqrt.py``)."""
+    out = torch.empty_like(x)
+    if one_loop:
+        function = library.fsbench_rsqrt_newton_one_loop
+        function.restype = None
+        function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        function(_ptr(x), _ptr(out), x.numel(), int(flush))
+    else:
+        function = library.fsbench_rsqrt_newton
+        function.restype = None
+        function.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
+        function(_ptr(x), _ptr(out), x.numel())
+    return out
 
 
 def reason() -> str:

@@ -178,7 +178,7 @@ def pool_cells(jobs: Iterable[tuple[Any, Sequence[CellKey]]], *, by_shots: bool,
         for key in keys:
             piece = key.shots if by_shots else (job, key.env, key.variant)
             pieces.setdefault(piece, []).append((job, key))
-    order = sorted(pieces, key=lambda piece: piece) if by_shots else list(pieces)
+    order = sorted(pieces) if by_shots else list(pieces)
     chunks: list[list[tuple[Any, CellKey]]] = []
     current: list[tuple[Any, CellKey]] = []
     used = 0

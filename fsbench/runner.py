@@ -538,7 +538,7 @@ def evaluate_pooled(parts: Sequence[tuple[PretrainJob, Sequence[CellKey], str]],
     args = (episodes, suite.evaluation.steps, suite.name, run_id)
     done: dict[CellKey, CellResult] = {}
     with plugin_code():
-        batchable = len({type(t[0]) for t in todo}) == 1 and batch_adaptable(type(todo[0][0])) if todo else False
+        batchable = bool(todo) and batch_adaptable(type(todo[0][0]))  # one method: adapt_many refuses mixed classes
     if batch and len(todo) > 1 and batchable:
         done = _evaluate_batch(todo, *args)
     return [done[c.key] if c.key in done else _evaluate_one(pretrained, c, *args, config_hash)
@@ -855,13 +855,12 @@ def _execute(config: RunConfig, p: RunPlan, state: _RunState, cache_root: Path, 
     """Every task runs in a worker (never here), under the integrity policy of its jobs (``jobs_of(task)``,
     default ``[task[0]]``): each job's own cache directory open, the rest of the cache closed."""
     jobs_of = jobs_of or (lambda task: [task[0]])
-    policies = {}
-    for t in tasks:
-        jobs = tuple(jobs_of(t))
-        if jobs not in policies:
-            policies[jobs] = integrity_policy(p.store, config.results, cache_root,
-                                              *[Path(cache_of[job]).with_suffix(".d") for job in jobs])
-    return state.map(in_worker, [(fn, policies[tuple(jobs_of(t))], *t) for t in tasks], poll, on_done)
+    task_jobs = [tuple(jobs_of(t)) for t in tasks]
+    policies = {jobs: integrity_policy(p.store, config.results, cache_root,
+                                       *[Path(cache_of[job]).with_suffix(".d") for job in jobs])
+                for jobs in set(task_jobs)}
+    return state.map(in_worker, [(fn, policies[jobs], *t) for jobs, t in zip(task_jobs, tasks, strict=True)],
+                     poll, on_done)
 
 
 def _cache_root(config: RunConfig, suite: Suite) -> Path:

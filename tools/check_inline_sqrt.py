@@ -17,7 +17,6 @@ bits than ``torch.sqrt`` (0 means identical everywhere), and the first few that 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import time
 
 import torch
@@ -31,10 +30,6 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     library = adam_kernel._compile()
-    blocks = library.fsbench_rsqrt_newton
-    blocks.restype, blocks.argtypes = None, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t]
-    one_loop = library.fsbench_rsqrt_newton_one_loop
-    one_loop.restype, one_loop.argtypes = None, [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
     print(f"kernel: {adam_kernel.load() and adam_kernel.reason()}; torch {torch.__version__}, "
           f"MKL {torch.backends.mkl.is_available()}")
     for form, flush in (("blocks", False), ("blocks", True), ("one loop", False), ("one loop", True)):
@@ -46,11 +41,7 @@ def main() -> None:
                 if flush and form == "one loop":
                     bits = bits[(bits >= 1 << 23) | (bits == 0)]
                 x = bits.view(torch.float32)
-                ours = torch.empty_like(x)
-                if form == "blocks":
-                    blocks(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(ours.data_ptr()), x.numel())
-                else:
-                    one_loop(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(ours.data_ptr()), x.numel(), int(flush))
+                ours = adam_kernel.emulated_sqrt(library, x, one_loop=form == "one loop", flush=flush)
                 differ = ours.view(torch.int32) != torch.sqrt(x).view(torch.int32)
                 count, checked = int(differ.sum()), checked + x.numel()
                 if count:
