@@ -168,7 +168,7 @@ class FlatAdam(torch.optim.Optimizer):
     ``torch.optim.Adam`` without ``fused`` / ``foreach`` allocates three temporaries per tensor and
     step (the decayed gradient, ``sqrt(v)``, the denominator) and runs its Python loop once per
     tensor. At the small minibatches of protocol 2 (8 samples) Adam is most of a batched step and is
-    bound by memory traffic, not arithmetic (``benchmarks/bench_adaptation.py``, README "Speed"), so
+    bound by memory traffic, not arithmetic (``benchmarks/bench_adaptation.py``, README "One cell engine"), so
     this runs the same kernels in the same order -- ``add(grad, param, alpha=wd)``, ``lerp_``,
     ``mul_`` + ``addcmul_``, ``sqrt``, ``div_`` + ``add_(eps)``, ``addcdiv_`` with the same Python
     scalars (bias corrections from a float step count, as torch computes them) -- into two preallocated
