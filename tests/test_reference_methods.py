@@ -109,12 +109,12 @@ def state(net: torch.nn.Module) -> dict[str, torch.Tensor]:
 # --- registration and protocol ---------------------------------------------------------------------
 
 
-def test_entry_points_name_the_five_classes_and_the_mean_baseline():
-    from fsbench_methods import MeanAction
+def test_entry_points_name_the_five_classes_and_the_two_baselines():
+    from fsbench_methods import LinearPolicy, MeanAction
 
     found = {ep.name: ep for ep in entry_points(group="fsbench.methods") if ep.value.startswith("fsbench_methods.")}
-    assert set(found) == {*ENTRY_POINTS, "mean"}
-    for name, cls in {**ENTRY_POINTS, "mean": MeanAction}.items():
+    assert set(found) == {*ENTRY_POINTS, "mean", "linear"}
+    for name, cls in {**ENTRY_POINTS, "mean": MeanAction, "linear": LinearPolicy}.items():
         assert found[name].load() is cls
         assert found[name].dist is not None and found[name].dist.name == "fsbench-methods"
 
