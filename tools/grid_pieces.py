@@ -24,8 +24,8 @@ from collections import defaultdict
 from datetime import datetime
 from pathlib import Path
 
-METHODS = ("finetune", "headft", "scratch", "mean", "multitask", "maml")
-"""The reference grid's methods: the paper's five and the trivial ``mean`` floor."""
+METHODS = ("finetune", "headft", "scratch", "mean", "linear", "multitask", "maml")
+"""The reference grid's methods: the paper's five, the trivial ``mean`` floor and the ``linear`` one."""
 
 
 def evaluation_folds(split: dict) -> dict[tuple[str, str], str]:
