@@ -944,7 +944,7 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
     pieces.sort(key=lambda task: -task_cost(k for _, keys in task for k in keys))  # largest first: workers end together
     tasks = [(tuple((job, keys, cache_of[job]) for job, keys in task), p.suite.name, config.store_root, config.episodes,
               run_ids[task[0][0].method], config.batch) for task in pieces]
-    bar = _bar(progress, total, "cells")
+    bar = _CellsBar(progress, [task_cost(k for _, keys in task for k in keys) for task in pieces], total)
 
     def on_done(i: int, cells: list[CellResult] | None, error: str | None) -> None:
         parts = tasks[i][0]
@@ -955,13 +955,41 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
         for job, keys, _ in parts:  # each job's cells carry its data hash
             store(cells[at:at + len(keys)], job)
             at += len(keys)
-        if bar is not None:
-            _update(bar, bar.n + len(cells))
+        bar.task_done(i, len(cells))
 
     _execute(config, p, state, _cache_root(config, p.suite), cache_of, evaluate_pooled, tasks, on_done=on_done,
              jobs_of=lambda task: [job for job, _, _ in task[0]])
-    if bar:
-        bar.close()
+    bar.close()
+
+
+class _CellsBar:
+    """The evaluation progress bar, advanced by each finished task's cost, not by its cell count.
+
+    The runner pools a K's cells into one task and runs the largest first (:func:`fsbench.cells.task_cost`:
+    ~K + 1 support trajectories' worth per cell), so cells finish in uneven chunks: on the main job the first
+    12 of 132 cells (one K = 50 task) are ~20 % of the work, and a bar counting cells started by showing
+    several times the real time left. This one fills by cost, so its time left is the work left; the cells
+    stored so far are shown beside it.
+    """
+
+    def __init__(self, enabled: bool, costs: list[int], cells: int) -> None:
+        self.costs, self.cells, self.done = costs, cells, 0
+        self.tqdm = None
+        if enabled and cells:
+            from tqdm import tqdm
+
+            self.tqdm = tqdm(total=sum(costs), desc=f"cells 0/{cells}",
+                             bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]")
+
+    def task_done(self, i: int, cells: int) -> None:
+        self.done += cells
+        if self.tqdm is not None:
+            self.tqdm.set_description_str(f"cells {self.done}/{self.cells}", refresh=False)
+            self.tqdm.update(self.costs[i])
+
+    def close(self) -> None:
+        if self.tqdm is not None:
+            self.tqdm.close()
 
 
 def _env_dims(envs: set[str]) -> dict[str, tuple[int, int]]:

@@ -681,3 +681,20 @@ def test_pretraining_progress_reports_are_shown_throttled_and_read_as_json_only(
     assert pretrain_progress(jobs, dirs, finished={0}) == ""
     write_progress(dirs[2], 7, None, "epoch")
     assert pretrain_progress(jobs, dirs, finished=set()) == "Hopper/mass s0 8000/8000 val 0.0200; Hopper/length s2 7 epoch"
+
+
+def test_the_cells_bar_fills_by_task_cost_and_counts_the_stored_cells() -> None:
+    """The pooled tasks finish in uneven chunks (largest first), so the bar advances by each task's cost."""
+    from fsbench.runner import _CellsBar
+
+    bar = _CellsBar(True, [51 * 12, 2 * 12, 11 * 9], 33)
+    bar.task_done(0, 12)
+    assert bar.tqdm is not None and bar.tqdm.n == 612 and bar.tqdm.total == 612 + 24 + 99
+    assert bar.tqdm.desc == "cells 12/33"
+    bar.task_done(2, 9)
+    assert bar.tqdm.n == 711 and bar.tqdm.desc == "cells 21/33"
+    bar.close()
+    quiet = _CellsBar(False, [3], 1)
+    quiet.task_done(0, 1)
+    quiet.close()
+    assert quiet.tqdm is None and quiet.done == 1
