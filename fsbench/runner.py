@@ -527,13 +527,13 @@ def evaluate_pooled(parts: Sequence[tuple[PretrainJob, Sequence[CellKey], str]],
     suite = get_suite(suite_name, store_root)
     store = Store(suite, store_root)
     todo: list[tuple[Any, str, _Cell]] = []
+    variants: dict[tuple[str, int | None], _Variant] = {}  # a variant's data once per task; its reward blocks per seed
     for job, cells, cache_path in parts:
         pretrained = pretrain_cache.load(Path(cache_path), name=job.method, config_hash=job.config_hash)
-        variants: dict[str, _Variant] = {}
         for key in cells:
-            vkey = f"{key.env}/{key.variant}"
+            vkey = (f"{key.env}/{key.variant}", job.seed if episodes > 0 else None)
             if vkey not in variants:
-                variants[vkey] = _load_variant(store, suite.unit(vkey), job, episodes)
+                variants[vkey] = _load_variant(store, suite.unit(vkey[0]), job, episodes)
             todo.append((pretrained, job.config_hash, _cell(suite, key, variants[vkey])))
     args = (episodes, suite.evaluation.steps, suite.name, run_id)
     done: dict[CellKey, CellResult] = {}
@@ -941,10 +941,12 @@ def _evaluate(config: RunConfig, p: RunPlan, state: _RunState, todo: dict[Pretra
         cell_bytes = {k: adapt_batch_bytes(obs_dim, act_dim, k * p.suite.rollouts.steps, 1) for k in config.shots}
         pieces += pool_cells(jobs, by_shots=config.episodes == 0, cell_bytes=cell_bytes, budget_bytes=budget,
                              max_cells=max_cells)
-    pieces.sort(key=lambda task: -task_cost(k for _, keys in task for k in keys))  # largest first: workers end together
+    costs = [task_cost(k for _, keys in task for k in keys) for task in pieces]
+    order = sorted(range(len(pieces)), key=lambda i: -costs[i])  # largest first: workers end together
+    pieces, costs = [pieces[i] for i in order], [costs[i] for i in order]
     tasks = [(tuple((job, keys, cache_of[job]) for job, keys in task), p.suite.name, config.store_root, config.episodes,
               run_ids[task[0][0].method], config.batch) for task in pieces]
-    bar = _CellsBar(progress, [task_cost(k for _, keys in task for k in keys) for task in pieces], total)
+    bar = _CellsBar(progress, costs, total)
 
     def on_done(i: int, cells: list[CellResult] | None, error: str | None) -> None:
         parts = tasks[i][0]
@@ -1030,7 +1032,7 @@ def _bar(enabled: bool, total: int, desc: str) -> Any:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit="cell" if desc == "cells" else "job")
+    return tqdm(total=total, desc=desc, unit="job")  # the pretraining bar; cells have their own (_CellsBar)
 
 
 def _update(bar: Any, n: int) -> None:
