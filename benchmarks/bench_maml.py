@@ -17,8 +17,21 @@ weights of the Linear layers, ``W1`` = the first layer's: support forward 2W and
 Hopper: 6 x 69,120 - 2 x 2,816 = 409,088 per sample, 5.24 GFLOP per meta-step.
 
     python benchmarks/bench_maml.py --threads 1                      # speed, CPU
+    MALLOC_MMAP_THRESHOLD_=4294967296 MALLOC_TRIM_THRESHOLD_=4294967296 \
+        python benchmarks/bench_maml.py --threads 1                  # the old step at its fastest
     python benchmarks/bench_maml.py --threads 1 --device cuda
     FSBENCH_HOME=... python benchmarks/bench_maml.py sweep --env Hopper --fold length   # validation sweep
+
+**The old step's time depends on glibc's allocator, the new one's does not.** ``vmap`` allocates
+~20 activation-sized temporaries (6.5 MB each) per meta-step. glibc serves an allocation that large
+from ``mmap`` (fresh pages: a page fault per 4 KiB, every step) until its dynamic threshold has risen
+above it, and it trims the heap back when the top is free, so whether the old step pays the page faults
+depends on the history of the process: measured 2026-12-25 on a Zen 3 EPYC, the old step took 122-189
+ms in nine processes of the default command (the new one 78-86 ms: 1.48-2.32x), 120-122 ms in three
+with the two variables above (every temporary from the heap, nothing trimmed: 1.42-1.48x) and 276-292
+ms in three with ``MALLOC_MMAP_THRESHOLD_=131072`` (every temporary mmapped: 3.55-3.66x). The new step
+reuses its buffers (:class:`fsbench_methods.maml.Workspace`), so its time is the same in all three.
+The speed-up against the old step's best case is the honest one to quote.
 
 **Sweep**: pretrains MAML on the training folds of one (env, fold) of the mini suite for each
 configuration of ``SWEEP`` (with ``--max-iterations``), and prints the held-out meta-validation loss

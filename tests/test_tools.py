@@ -115,6 +115,12 @@ def test_missing_pieces_become_commands_whole_envs_or_their_missing_folds_maml_i
     assert "--variants" not in runs[3] and "--timeout" not in runs[3]
     assert f"--folds joint,length --curves {pieces}/curves/Hopper-maml-joint-length.json" in "\n".join(lines)
     assert sum(line.startswith("fsbench merge") for line in lines) == 4
+    rerun = tool.piece_commands({("Hopper", "maml"): {"massinc-200-torsogeom"}}, fold_of, pieces,
+                                ["meta_iterations=20000"], 14400, "v3")
+    assert rerun[0].endswith("--variants Hopper/massinc-200-torsogeom --timeout 14400 --method-config "
+                             "meta_iterations=20000 --results results/v3-Hopper-maml-mass.sqlite")
+    assert rerun[2].endswith("--folds mass --method-config meta_iterations=20000 "
+                             f"--curves {pieces}/curves/Hopper-maml-mass.json")
 
 
 def test_cache_entries_walk_the_grids_pretrainings_and_report_missing_ones(curves_tool, tmp_path, monkeypatch, capsys):
@@ -280,3 +286,35 @@ def test_the_committed_cap_check_pairs_the_grids_own_cells_and_curves():
         for step in range(0, run["grid_steps"] + 1, 1000):
             assert check.mean_val(run, step) == pytest.approx(check.mean_val(old, step), rel=1e-4), step
         assert check.mean_val(run, run["best_step"]) < check.mean_val(old, old["best_step"])
+
+
+def test_the_tools_method_config_names_the_runs_config_hash(curves_tool):
+    """``--method-config`` of tools/maml_curves.py and tools/grid_cache.py finds a piece run with
+    ``fsbench run --method-config``: the same overrides, the same config hash (so its cache entries)."""
+    from fsbench.registry import instantiate
+    from fsbench.runner import describe_method
+
+    ours = curves_tool.overrides(["maml.meta_iterations=20000", "meta_patience=7"])
+    assert ours == {"meta_iterations": "20000", "meta_patience": "7"}
+    chash = describe_method("maml", ours, None).config_hash
+    assert chash == instantiate("maml", {"meta_iterations": "20000", "meta_patience": "7"})[2]
+    assert chash != describe_method("maml", curves_tool.overrides(None), None).config_hash
+    with pytest.raises(SystemExit, match="KEY=VALUE"):
+        curves_tool.overrides(["meta_iterations"])
+
+
+def test_a_rerun_of_one_method_keeps_the_other_methods_cells_bit_for_bit(tmp_path):
+    """``assemble_grid.py --keep``: the previous grid's cells of the kept methods become one piece, with
+    exactly the run records they name, and read back as the same cells."""
+    from fsbench.report import load_results
+
+    assemble = _load("assemble_grid")
+    previous = Path(__file__).resolve().parents[1] / "leaderboards" / "mini" / "cells.json"
+    piece = tmp_path / "kept.json"
+    assert assemble.kept_piece(previous, {"finetune", "mean"}, piece) == 2 * 165
+    cells, runs, kind = load_results(piece)
+    before = [c for c in load_results(previous)[0] if c.key.method in ("finetune", "mean")]
+    assert kind == "cells" and cells == before
+    assert {r.run_id for r in runs} == {c.run_id for c in cells} and {r.method for r in runs} == {"finetune", "mean"}
+    with pytest.raises(SystemExit, match="no cells of nosuch"):
+        assemble.kept_piece(previous, {"finetune", "nosuch"}, piece)

@@ -17,12 +17,18 @@ does the assembly steps CONTRIBUTING lists, in order, so none is forgotten::
    the README's comparison tables and the closing note's;
 6. ``tools/grid_pieces.py --walls``: the grid's wall time.
 
+A rerun of some methods only (Meta-Learning to its plateau, say) keeps the others' cells from the grid it
+replaces: ``--keep finetune,headft,scratch,mean,linear,multitask`` adds the previous ``--out/cells.json``'s
+cells of those methods (and their run records) as one more piece, so steps 1-5 see a whole grid and the
+kept cells stay bit for bit; the walls of step 6 are then the rerun pieces' only.
+
 What stays by hand: the README's numbers and prose, and ``git rm -r leaderboards/mini/pieces``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import subprocess
 import sys
@@ -54,6 +60,21 @@ def step(title: str, argv: list[str]) -> None:
         raise SystemExit(f"{title} failed (exit {done.returncode}); nothing after it ran")
 
 
+def kept_piece(previous: Path, methods: set[str], dest: Path) -> int:
+    """Write ``previous``'s (a ``cells.json``) cells of ``methods``, with the run records they name, to
+    ``dest`` as one grid piece; returns the number of cells. Refuses a method ``previous`` has no cell of."""
+    data = json.loads(previous.read_text())
+    cells = [c for c in data["cells"] if c["method"] in methods]
+    missing = sorted(methods - {c["method"] for c in cells})
+    if missing:
+        raise SystemExit(f"--keep: {previous} has no cells of {', '.join(missing)}")
+    ids = {c["run_id"] for c in cells}
+    provenance = {**data["provenance"], "runs": [r for r in data["provenance"]["runs"] if r["run_id"] in ids]}
+    provenance.pop("header", None)  # rendered from the runs
+    dest.write_text(json.dumps({**data, "provenance": provenance, "cells": cells}) + "\n")
+    return len(cells)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--pieces", type=Path, default=REFERENCE / "pieces")
@@ -62,22 +83,36 @@ def main(argv: list[str] | None = None) -> int:
                         help="the results store the pieces are merged into (replaced)")
     parser.add_argument("--split", type=Path, default=Path("fsbench/splits/mini.json"))
     parser.add_argument("--partial", action="store_true", help="assemble an incomplete grid (a preview)")
+    parser.add_argument("--keep", default="", help="methods whose cells the previous --out/cells.json keeps "
+                        "(comma-separated; a rerun of the other methods only)")
     args = parser.parse_args(argv)
-    pieces = sorted(args.pieces.glob("*.json"))
-    if not pieces:
+    rerun = sorted(args.pieces.glob("*.json"))
+    if not rerun:
         raise SystemExit(f"no pieces in {args.pieces}")
-    print(f"== completeness: tools/grid_pieces.py --pieces {args.pieces}", flush=True)
-    complete = grid_pieces.main(["--pieces", str(args.pieces), "--split", str(args.split)]) == 0
-    if not complete and not args.partial:
-        raise SystemExit("the grid is not complete (above); run the missing pieces, or preview with --partial --out DIR")
-    if not complete and args.out.resolve() == REFERENCE.resolve():
-        raise SystemExit(f"--partial never writes into {REFERENCE}: pass another --out")
-    args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         old = Path(tmp) / "old-cells.json"
         previous = args.out / "cells.json"
         if previous.is_file():
             shutil.copyfile(previous, old)
+        pieces, keep = rerun, set(filter(None, args.keep.split(",")))
+        if keep:
+            if not old.is_file():
+                raise SystemExit(f"--keep needs the grid it keeps cells of: no {previous}")
+            whole = Path(tmp) / "pieces"
+            whole.mkdir()
+            for piece in rerun:
+                shutil.copyfile(piece, whole / piece.name)
+            n = kept_piece(old, keep, whole / "kept-from-previous-grid.json")
+            print(f"== kept: {n} cells of {', '.join(sorted(keep))} from {previous}", flush=True)
+            pieces = sorted(whole.glob("*.json"))
+        where = pieces[0].parent
+        print(f"== completeness: tools/grid_pieces.py --pieces {where}", flush=True)
+        complete = grid_pieces.main(["--pieces", str(where), "--split", str(args.split)]) == 0
+        if not complete and not args.partial:
+            raise SystemExit("the grid is not complete (above); run the missing pieces, or preview with --partial --out DIR")
+        if not complete and args.out.resolve() == REFERENCE.resolve():
+            raise SystemExit(f"--partial never writes into {REFERENCE}: pass another --out")
+        args.out.mkdir(parents=True, exist_ok=True)
         args.results.parent.mkdir(parents=True, exist_ok=True)
         args.results.unlink(missing_ok=True)
         cli = fsbench_cli()
@@ -97,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
             (args.out / "changes.md").write_text(title + text + "\n")
             print(f"wrote {args.out / 'changes.md'}")
     print(f"\n== walls: tools/grid_pieces.py --walls {args.pieces}/*.json", flush=True)
-    grid_pieces.main(["--walls", *map(str, pieces)])
+    grid_pieces.main(["--walls", *map(str, rerun)])
     if not complete:
         print("\nPARTIAL: the grid is not complete; this is a preview")
     return 0 if complete else 1

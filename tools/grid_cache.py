@@ -125,10 +125,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--envs", default="", help="save: only these envs (comma-separated)")
     parser.add_argument("--folds", default="", help="save: only these folds (comma-separated)")
     parser.add_argument("--carry", type=Path, default=CARRY)
+    parser.add_argument("--method-config", action="append", metavar="KEY=VALUE",
+                        help="the piece's --method-config (its pretrainings are cached under that config's hash)")
     args = parser.parse_args(argv)
+    from maml_curves import overrides
+
     from fsbench.runner import describe_method
 
-    desc = describe_method(args.method, {}, None)
+    config = overrides(args.method_config)
+    desc = describe_method(args.method, config, None)
     if desc.error:
         raise SystemExit(desc.error)
     carried = args.carry / args.method
@@ -138,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         from fsbench.store import Store
         from fsbench.suite import get_suite
 
-        entries = cache_entries(args.method, args.suite, args.seeds, {}, envs=set(filter(None, args.envs.split(","))),
+        entries = cache_entries(args.method, args.suite, args.seeds, config, envs=set(filter(None, args.envs.split(","))),
                                 folds=set(filter(None, args.folds.split(","))))
         keys = carry_out([p for _, p in entries if p is not None], carried)
         suite = get_suite(args.suite)

@@ -8,6 +8,8 @@ variants each method still lacks, so the next piece to run is plain::
     python tools/grid_pieces.py                   # leaderboards/mini/pieces/*.json against mini
     python tools/grid_pieces.py --pieces DIR --methods finetune,maml
     python tools/grid_pieces.py --commands        # also print the commands of the missing pieces
+    python tools/grid_pieces.py --methods maml --commands --method-config meta_iterations=20000 \
+        --timeout 14400 --tag v3                  # the Meta-Learning rerun's (CONTRIBUTING.md)
     python tools/grid_pieces.py --walls           # and each piece's wall time, summed over the grid
     python tools/grid_pieces.py --walls leaderboards/mini/cells.json   # the same for any cells.json
 
@@ -49,10 +51,14 @@ RUN = "fsbench run --shots 0,1,10,25,50 --seeds 3 --episodes 5 --workers 2"
 
 
 def piece_commands(missing: dict[tuple[str, str], set[str]], fold_of: dict[tuple[str, str], str],
-                   pieces: Path) -> list[str]:
+                   pieces: Path, method_config: list[str] | None = None, timeout: int = 7200,
+                   tag: str = "v2") -> list[str]:
     """Shell commands that run and merge the pieces still missing, one ``ENV-METHOD[-FOLDS]`` each: a whole
     env where none of its variants is in, else its missing variants; Meta-Learning in pairs of folds,
-    with a longer per-task limit and its curves kept beside the cells (``tools/maml_curves.py --curves``)."""
+    with a longer per-task limit (``timeout`` s) and its curves kept beside the cells (``tools/maml_curves.py
+    --curves``). ``method_config`` (``KEY=VALUE`` items) goes to the run and the curves alike; ``tag``
+    prefixes the results stores."""
+    config = "".join(f" --method-config {item}" for item in method_config or [])
     lines = []
     for (env, method), variants in sorted(missing.items()):
         ordered = sorted(variants, key=lambda v: fold_of[(env, v)])
@@ -63,11 +69,12 @@ def piece_commands(missing: dict[tuple[str, str], set[str]], fold_of: dict[tuple
             folds = [fold_of[(env, v)] for v in part]
             name = f"{env}-{method}" + ("" if whole and method != "maml" else "-" + "-".join(folds))
             select = "" if whole and method != "maml" else " --variants " + ",".join(f"{env}/{v}" for v in part)
-            limit = " --timeout 7200" if method == "maml" else ""
-            lines.append(f"{RUN} --method {method} --envs {env}{select}{limit} --results results/v2-{name}.sqlite")
-            lines.append(f"fsbench merge results/v2-{name}.sqlite --into {pieces}/{name}.json")
+            limit = f" --timeout {timeout}" if method == "maml" else ""
+            lines.append(f"{RUN} --method {method} --envs {env}{select}{limit}{config} "
+                         f"--results results/{tag}-{name}.sqlite")
+            lines.append(f"fsbench merge results/{tag}-{name}.sqlite --into {pieces}/{name}.json")
             if method == "maml":
-                lines.append(f"python tools/maml_curves.py --envs {env} --folds {','.join(folds)} "
+                lines.append(f"python tools/maml_curves.py --envs {env} --folds {','.join(folds)}{config} "
                              f"--curves {pieces}/curves/{name}.json")
     return lines
 
@@ -118,6 +125,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", type=Path, default=Path("fsbench/splits/mini.json"))
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--commands", action="store_true", help="print the commands of the missing pieces")
+    parser.add_argument("--method-config", action="append", metavar="KEY=VALUE",
+                        help="--commands: the pieces' --method-config (e.g. meta_iterations=20000)")
+    parser.add_argument("--timeout", type=int, default=7200, help="--commands: Meta-Learning's per-task limit (s)")
+    parser.add_argument("--tag", default="v2", help="--commands: the results stores' prefix")
     parser.add_argument("--walls", nargs="*", type=Path, metavar="CELLS_JSON",
                         help="print each piece's wall time and the total (of these files; default the pieces)")
     args = parser.parse_args(argv)
@@ -155,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{done} of {len(want)} cells finished ok in {args.pieces}")
     if args.commands and missing:
         print("\n# the missing pieces (run from a clean checkout of one commit; commit each piece's files):")
-        print("\n".join(piece_commands(missing, fold_of, args.pieces)))
+        print("\n".join(piece_commands(missing, fold_of, args.pieces, args.method_config, args.timeout, args.tag)))
     return 0 if done == len(want) and not mixed else 1
 
 

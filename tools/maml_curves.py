@@ -164,6 +164,17 @@ def _names(text: str | None) -> set[str] | None:
     return set(text.split(",")) if text else None
 
 
+def overrides(items: list[str] | None) -> dict[str, str]:
+    """``--method-config KEY=VALUE`` items as the runner's overrides (the same config hash as ``fsbench run``'s)."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--method-config {item!r}: expected KEY=VALUE")
+        out[key.removeprefix("maml.")] = value
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--suite", default="mini")
@@ -173,13 +184,15 @@ def main() -> None:
     ap.add_argument("--envs", help="comma-separated envs to read from the cache (default: all)")
     ap.add_argument("--folds", help="comma-separated folds (categories) to read from the cache (default: all)")
     ap.add_argument("--from", dest="sources", type=Path, nargs="+", help="read curves from --curves files, not the cache")
+    ap.add_argument("--method-config", action="append", metavar="KEY=VALUE",
+                    help="the run's --method-config (its pretrainings are cached under that config's hash)")
     args = ap.parse_args()
     if (args.out is None) == (args.curves is None):
         raise SystemExit("give one of --out (the leaderboard's files) and --curves (one piece's JSON)")
     if args.sources:
         rows = from_files(args.sources)
     else:
-        rows = curves(args.suite, args.seeds, {}, envs=_names(args.envs), folds=_names(args.folds))
+        rows = curves(args.suite, args.seeds, overrides(args.method_config), envs=_names(args.envs), folds=_names(args.folds))
     if not rows:
         raise SystemExit(f"no MAML pretraining of suite {args.suite} in {data_home() / 'pretrained'}: run the grid first")
     if args.curves is not None:
