@@ -116,6 +116,8 @@ def speed(args: argparse.Namespace) -> None:
                                       args.device)
     print(f"fsbench {fsbench.__version__}, torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}, device {args.device}, {args.threads} thread(s)")
+    malloc = " ".join(f"{k}={v}" for k, v in sorted(os.environ.items()) if k.startswith("MALLOC_"))
+    print(f"allocator: {malloc or 'glibc default'} (the old step's time depends on it; see this file's docstring)")
     print(f"{args.env} {obs_dim}->256->256->{act_dim}: {args.batch} tasks x ({args.support} + {args.query}) samples, "
           f"{args.inner_steps} inner step(s), {args.shots} support trajectories; {flops / 1e9:.2f} GFLOP per meta-step")
 
