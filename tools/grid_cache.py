@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from fsbench.runner import describe_method
 
-    config = overrides(args.method_config)
+    config = overrides(args.method_config, args.method)
     desc = describe_method(args.method, config, None)
     if desc.error:
         raise SystemExit(desc.error)

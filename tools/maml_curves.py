@@ -164,15 +164,17 @@ def _names(text: str | None) -> set[str] | None:
     return set(text.split(",")) if text else None
 
 
-def overrides(items: list[str] | None) -> dict[str, str]:
-    """``--method-config KEY=VALUE`` items as the runner's overrides (the same config hash as ``fsbench run``'s)."""
-    out = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise SystemExit(f"--method-config {item!r}: expected KEY=VALUE")
-        out[key.removeprefix("maml.")] = value
-    return out
+def overrides(items: list[str] | None, method: str = "maml") -> dict[str, str]:
+    """``--method-config`` items (``KEY=VALUE`` or ``METHOD.KEY=VALUE``) as ``fsbench run`` reads them, so
+    the same items give the same config hash (and so the same cache entries)."""
+    import click
+
+    from fsbench.cli.run import _method_config
+
+    try:
+        return _method_config(tuple(items or ()), (method,)).get(method, {})
+    except click.BadParameter as exc:
+        raise SystemExit(f"--method-config: {exc.message}") from exc
 
 
 def main() -> None:
