@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -248,6 +249,21 @@ def test_grid_compare_pairs_only_common_cells_and_marks_changes_beyond_their_int
     assert rows["| normalised return"].split(" | ")[1:] == ["0.8000 -> 0.9000", "0.8000 -> 0.9000 |"]
     worse = compare.tables(new, old, reps=300)
     assert " -> *" in worse.splitlines()[4] and "**" not in worse.splitlines()[4]  # doubled: italics
+
+
+def test_grid_compare_gives_a_method_kept_cell_for_cell_one_line_and_tables_a_changed_one():
+    compare = _load("grid_compare")
+    kept = [_result("scratch", "Hopper", v, k, s, 0.2) for v in ("v0", "v1") for k in (0, 1) for s in range(3)]
+    old = kept + [_result("maml", "Hopper", v, k, s, 0.1) for v in ("v0", "v1") for k in (0, 1) for s in range(3)]
+    new = kept + [_result("maml", "Hopper", v, k, s, 0.05) for v in ("v0", "v1") for k in (0, 1) for s in range(3)]
+    text = compare.tables(old, new, reps=300)
+    assert text.startswith("Unchanged, cell for cell (12 cells") and "): scratch." in text.splitlines()[0]
+    assert "### maml" in text and "### scratch" not in text
+    # one query loss that differs in its last bits is a change: the method gets its table
+    nudged = [replace(c, query_loss=c.query_loss * (1 + 1e-12)) if c.key.seed == 0 and c.key.method == "scratch"
+              else c for c in new]
+    text = compare.tables(old, nudged, reps=300)
+    assert "### scratch" in text and "Unchanged" not in text
 
 
 def test_assemble_refuses_an_incomplete_grid_and_never_previews_into_the_reference(tmp_path, monkeypatch, capsys):

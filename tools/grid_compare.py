@@ -15,7 +15,9 @@ old grid's other variants). **Bold**: the paired ratio new/old (:func:`fsbench.s
 geometric mean over the pairs, 95 % bootstrap CI, variants fixed, seeds and query trajectories
 resampled) lies wholly below 1; *italics*: wholly above 1 (worse). ``--ratios`` adds the ratio and its CI
 under each entry. The last row of each table is the normalised return (adapted / target, mean over the
-same cells; no interval), where both sides measured rewards. Reads data without unpickling; writes
+same cells; no interval), where both sides measured rewards. A method whose cells are the same on both
+sides, cell for cell (same cells, same query and trajectory losses, same returns: a rerun of other
+methods kept it), gets one line instead of a table of 1.00s. Reads data without unpickling; writes
 nothing.
 """
 
@@ -28,7 +30,7 @@ from pathlib import Path
 
 from fsbench.leaderboard import format_entry, format_interval
 from fsbench.report import load_results
-from fsbench.results import CellResult
+from fsbench.results import CellKey, CellResult
 from fsbench.stats import OVERALL, Comparison, compare_sources
 
 DIGITS = 4
@@ -68,14 +70,40 @@ def return_means(old: Sequence[CellResult], new: Sequence[CellResult], method: s
     return {s: (sum(p[0] for p in v) / len(v), sum(p[1] for p in v) / len(v)) for s, v in sorted(pooled.items())}
 
 
+def _measured(c: CellResult) -> tuple[object, ...]:
+    """What a cell measured: two cells with equal tuples agree on every number a table or the stats read."""
+    return (c.status, c.query_loss, c.reward, c.target_reward, c.zero_action_loss, c.random_reward,
+            c.trajectory_losses, c.trajectory_zero_losses)
+
+
+def unchanged_methods(old: Sequence[CellResult], new: Sequence[CellResult]) -> list[str]:
+    """The methods both sides hold with the same cells measuring the same numbers (bit for bit)."""
+    def by_method(cells: Sequence[CellResult]) -> dict[str, dict[CellKey, tuple[object, ...]]]:
+        out: dict[str, dict[CellKey, tuple[object, ...]]] = defaultdict(dict)
+        for c in cells:
+            out[c.key.method][c.key] = _measured(c)
+        return out
+
+    a, b = by_method(old), by_method(new)
+    return sorted(m for m in set(a) & set(b) if a[m] == b[m])
+
+
 def tables(old: Sequence[CellResult], new: Sequence[CellResult], methods: Sequence[str] | None = None,
            ratios: bool = False, reps: int = 2000) -> str:
-    """The Markdown tables, one per method both sources hold."""
-    comparisons = compare_sources(old, new, methods=methods, reps=reps)
+    """The Markdown tables, one per method both sources hold (a line for the methods that did not change)."""
+    same = [m for m in unchanged_methods(old, new) if not methods or m in methods]
+    out = []
+    if same:
+        n = sum(1 for c in new if c.key.method in same)
+        out += [(f"Unchanged, cell for cell ({n} cells with the same query losses, per-trajectory losses and "
+                 f"returns on both sides): {', '.join(same)}."), ""]
+    # Filtered after the bootstrap, by label (``method`` or ``method@hash``), so the other methods'
+    # intervals are the ones a comparison of everything prints.
+    comparisons = [c for c in compare_sources(old, new, methods=methods, reps=reps)
+                   if c.a.split("@", 1)[0] not in same]
     by_method: dict[str, dict[tuple[str, int], Comparison]] = defaultdict(dict)
     for c in comparisons:
         by_method[c.a][(c.env, c.shots)] = c
-    out = []
     for method, cells in by_method.items():
         shots = sorted({s for _, s in cells})
         envs = [e for e in dict.fromkeys(e for e, _ in cells) if e != OVERALL] + (
