@@ -334,3 +334,27 @@ def test_a_rerun_of_one_method_keeps_the_other_methods_cells_bit_for_bit(tmp_pat
     assert {r.run_id for r in runs} == {c.run_id for c in cells} and {r.method for r in runs} == {"finetune", "mean"}
     with pytest.raises(SystemExit, match="no cells of nosuch"):
         assemble.kept_piece(previous, {"finetune", "nosuch"}, piece)
+
+
+def test_the_cap_check_reruns_are_the_plateau_reruns_cells_bit_for_bit():
+    """The eight cap-16000 pretrainings (``maml_cap16000.json``) and the same (env, fold, seed) of the
+    Meta-Learning rerun with cap 20000 (``pieces/`` while it runs, the grid once assembled) both stopped
+    on the plateau rule, so the cap is the only difference between the runs and must not matter: same
+    stopping step, same kept step, every cell's query loss equal to the last bit (different sessions,
+    commits ``db175d2`` and ``467e2b6``)."""
+    grid_dir = TOOLS.parent / "leaderboards" / "mini"
+    pieces = sorted((grid_dir / "pieces").glob("*maml*.json"))
+    sources = pieces or [grid_dir / "cells.json"]
+    curves_files = sorted((grid_dir / "pieces" / "curves").glob("*.json")) or [grid_dir / "maml_curves.json"]
+    loss = {(c["env"], c["variant"], c["seed"], c["shots"]): c["query_loss"] for path in sources
+            for c in json.loads(path.read_text())["cells"] if c["method"] == "maml"}
+    curves = {(c["env"], c["fold"], c["seed"]): c for path in curves_files for c in json.loads(path.read_text())}
+    runs = json.loads((grid_dir / "maml_cap16000.json").read_text())
+    compared = 0
+    for run in runs:
+        rerun = curves[(run["env"], run["fold"], run["seed"])]
+        assert (rerun["steps"], rerun["best_step"]) == (run["steps"], run["best_step"])
+        for c in run["cells"]:
+            assert loss[(run["env"], c["variant"], c["seed"], c["shots"])] == c["loss"], (run["env"], c)
+            compared += 1
+    assert compared == 5 * len(runs) == 40
