@@ -72,16 +72,16 @@ def return_means(old: Sequence[CellResult], new: Sequence[CellResult], method: s
 
 def _measured(c: CellResult) -> tuple[object, ...]:
     """What a cell measured: two cells with equal tuples agree on every number a table or the stats read."""
-    return (c.status, c.query_loss, c.reward, c.target_reward, c.zero_action_loss, c.random_reward,
-            c.trajectory_losses, c.trajectory_zero_losses)
+    return (c.status, c.query_loss, c.reward, c.target_reward, c.normalized_reward, c.zero_action_loss,
+            c.random_reward, c.trajectory_losses, c.trajectory_zero_losses)
 
 
 def unchanged_methods(old: Sequence[CellResult], new: Sequence[CellResult]) -> list[str]:
     """The methods both sides hold with the same cells measuring the same numbers (bit for bit)."""
-    def by_method(cells: Sequence[CellResult]) -> dict[str, dict[CellKey, tuple[object, ...]]]:
-        out: dict[str, dict[CellKey, tuple[object, ...]]] = defaultdict(dict)
-        for c in cells:
-            out[c.key.method][c.key] = _measured(c)
+    def by_method(cells: Sequence[CellResult]) -> dict[str, dict[tuple[CellKey, str | None], tuple[object, ...]]]:
+        out: dict[str, dict[tuple[CellKey, str | None], tuple[object, ...]]] = defaultdict(dict)
+        for c in cells:  # keyed with the config: a method run under two configs keeps both cells
+            out[c.key.method][(c.key, c.config_hash)] = _measured(c)
         return out
 
     a, b = by_method(old), by_method(new)
