@@ -1,6 +1,6 @@
 """Resumable pretraining: a method's checkpoint in its pretraining's ``cache_dir``, safetensors and JSON.
 
-A long pretraining (the reference Meta-Learning's 8000 meta-steps cost 11-45 CPU-minutes by machine)
+A long pretraining (the reference Meta-Learning meta-trains for up to 20000 steps, tens of CPU-minutes)
 cut by a task timeout, Ctrl-C, a killed worker or a session's end would otherwise start again from
 step 0 when the run is resumed. A method that calls :meth:`fsbench.method.PretrainContext.save_checkpoint`
 every so often and :meth:`~fsbench.method.PretrainContext.load_checkpoint` when it starts resumes where
@@ -39,7 +39,7 @@ SIDECAR = "checkpoint.json"
 """The file in ``cache_dir`` that names the current checkpoint's tensors and holds its JSON document."""
 
 MAX_SIDECAR_BYTES = 64 << 20
-"""Larger sidecars are refused unread (Meta-Learning's, with an 8000-step curve, is ~0.3 MB)."""
+"""Larger sidecars are refused unread (Meta-Learning's, with a 20000-step curve, is ~0.6 MB)."""
 
 _PAYLOAD = re.compile(r"^checkpoint-[0-9a-f]{16}\.safetensors$")
 

@@ -420,3 +420,22 @@ def test_methods_honour_cuda_device(name, data, base_policy, tmp_path):
     assert next(method.net.parameters()).is_cuda
     out = method.predict(data[HELD_OUT].obs[0])
     assert out.dtype == np.float32 and out.shape == (STEPS, 3)
+
+
+def test_the_reference_grid_ran_every_method_at_its_default_config():
+    """``leaderboards/mini/cells.json``: every method's cells carry one config hash, its default's, so
+    ``fsbench run --method NAME`` with no ``--method-config`` runs the configuration the leaderboard shows
+    (Meta-Learning's rerun used ``meta_iterations=20000`` as an override before it became the default:
+    the same hash). A default changed without rerunning its method's cells fails here."""
+    import json
+    from pathlib import Path
+
+    from fsbench.registry import instantiate
+
+    grid = json.loads((Path(__file__).resolve().parents[1] / "leaderboards" / "mini" / "cells.json").read_text())
+    hashes: dict[str, set[str]] = {}
+    for cell in grid["cells"]:
+        hashes.setdefault(cell["method"], set()).add(cell["config_hash"])
+    assert set(hashes) == {"finetune", "headft", "maml", "multitask", "scratch", "mean", "linear"}
+    for name, found in sorted(hashes.items()):
+        assert found == {instantiate(name, {})[2]}, name

@@ -277,31 +277,26 @@ def test_assemble_refuses_an_incomplete_grid_and_never_previews_into_the_referen
     assert not (tmp_path / "out").exists()
 
 
-def test_the_committed_cap_check_pairs_the_grids_own_cells_and_curves():
-    """``leaderboards/mini/maml_cap16000.json`` (README, "What the 8000 cap costs the reference numbers"):
-    each paired cell's grid loss is the committed leaderboard's cell, its ratio is rerun / grid, and the
-    rerun's validation curve equals the committed curve of the same pretraining up to the grid's cap, so
-    the two runs differ by the cap only."""
-    import csv
-
+def test_the_committed_cap_check_is_internally_consistent_and_shares_the_grids_curves():
+    """``leaderboards/mini/maml_cap16000.json`` (README, "What the 8000 cap cost", history): the eight
+    cap-16000 checks against protocol 2's first grid (cap 8000). Its ``grid_loss`` entries are that
+    superseded grid's cells (``git show d24df40:leaderboards/mini/cells.csv``), so here each record is
+    checked on its own: plateau-stopped between the old cap and its own, ratio = loss / grid_loss, and
+    its validation curve equal to the committed grid's curve of the same pretraining (the cap-20000
+    rerun's, the same bits) over its whole length, so the runs differ by the cap only."""
     check = _load("maml_cap_check")
     grid_dir = TOOLS.parent / "leaderboards" / "mini"
     runs = json.loads((grid_dir / "maml_cap16000.json").read_text())
-    with open(grid_dir / "cells.csv", newline="") as f:
-        grid = {(r["env"], r["variant"], int(r["seed"]), int(r["shots"])): float(r["query_loss"])
-                for r in csv.DictReader(f) if r["method"] == "maml"}
     committed = {(c["env"], c["fold"], c["seed"]): c for c in json.loads((grid_dir / "maml_curves.json").read_text())}
     assert {(r["env"], r["fold"]) for r in runs} == {("Hopper", "mass"), ("HalfCheetah", "joint"), ("Walker2d", "mass")}
     for run in runs:
         assert run["grid_steps"] < run["steps"] < run["cap"] and run["best_step"] <= run["steps"]  # plateaued
         assert [c["shots"] for c in run["cells"]] == [0, 1, 10, 25, 50]
         for c in run["cells"]:
-            assert c["grid_loss"] == grid[(run["env"], c["variant"], c["seed"], c["shots"])]
             assert c["ratio"] == pytest.approx(c["loss"] / c["grid_loss"])
         old = committed[(run["env"], run["fold"], run["seed"])]
-        for step in range(0, run["grid_steps"] + 1, 1000):
+        for step in range(0, run["steps"] + 1, 1000):
             assert check.mean_val(run, step) == pytest.approx(check.mean_val(old, step), rel=1e-4), step
-        assert check.mean_val(run, run["best_step"]) < check.mean_val(old, old["best_step"])
 
 
 def test_the_tools_method_config_names_the_runs_config_hash(curves_tool):
@@ -338,17 +333,14 @@ def test_a_rerun_of_one_method_keeps_the_other_methods_cells_bit_for_bit(tmp_pat
 
 def test_the_cap_check_reruns_are_the_plateau_reruns_cells_bit_for_bit():
     """The eight cap-16000 pretrainings (``maml_cap16000.json``) and the same (env, fold, seed) of the
-    Meta-Learning rerun with cap 20000 (``pieces/`` while it runs, the grid once assembled) both stopped
+    Meta-Learning rerun with cap 20000 (the committed grid's cells and curves) both stopped
     on the plateau rule, so the cap is the only difference between the runs and must not matter: same
     stopping step, same kept step, every cell's query loss equal to the last bit (different sessions,
     commits ``db175d2`` and ``467e2b6``)."""
     grid_dir = TOOLS.parent / "leaderboards" / "mini"
-    pieces = sorted((grid_dir / "pieces").glob("*maml*.json"))
-    sources = pieces or [grid_dir / "cells.json"]
-    curves_files = sorted((grid_dir / "pieces" / "curves").glob("*.json")) or [grid_dir / "maml_curves.json"]
-    loss = {(c["env"], c["variant"], c["seed"], c["shots"]): c["query_loss"] for path in sources
-            for c in json.loads(path.read_text())["cells"] if c["method"] == "maml"}
-    curves = {(c["env"], c["fold"], c["seed"]): c for path in curves_files for c in json.loads(path.read_text())}
+    loss = {(c["env"], c["variant"], c["seed"], c["shots"]): c["query_loss"]
+            for c in json.loads((grid_dir / "cells.json").read_text())["cells"] if c["method"] == "maml"}
+    curves = {(c["env"], c["fold"], c["seed"]): c for c in json.loads((grid_dir / "maml_curves.json").read_text())}
     runs = json.loads((grid_dir / "maml_cap16000.json").read_text())
     compared = 0
     for run in runs:

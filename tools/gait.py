@@ -12,7 +12,7 @@ upright evaluation target. This prints the evidence, from the data and the grid'
   reward blocks the grid uses (the same reset seeds; checked against ``--cells``, the grid's stored 0-shot
   cell, when given) and its share of steps on its back.
 
-    python tools/gait.py --cells leaderboards/mini/pieces/HalfCheetah-multitask.json     # after the grid's piece
+    python tools/gait.py --cells leaderboards/mini/cells.json     # with the grid's cache in the data home
     python tools/gait.py --method maml --seeds 3
 
 Reads the shipped data and the checksummed pretrained cache of ``FSBENCH_HOME`` (no unpickling).

@@ -43,8 +43,9 @@ def expected_cells(split: dict, methods: list[str]) -> set[tuple[str, str, str, 
 
 
 MAML_PER_PIECE = 2
-"""Evaluation variants (folds) per Meta-Learning piece: 2 x 3 seeds = 6 pretrainings of up to 8000
-meta-steps, three full rounds on two workers, short enough to finish and commit within a session."""
+"""Evaluation variants (folds) per Meta-Learning piece: 2 x 3 seeds = 6 pretrainings of up to 20000
+meta-steps (plateau-stopped at 7500-18,100 in the reference grid), three rounds on two workers, ~35-75 min,
+short enough to finish and commit within a session."""
 
 RUN = "fsbench run --shots 0,1,10,25,50 --seeds 3 --episodes 5 --workers 2"
 """The reference grid's settings (README, "Reference results")."""

@@ -1,7 +1,9 @@
 """How far the reference Meta-Learning is from converged: a longer-capped rerun against the grid's cells.
 
-The reference grid caps MAML at ``meta_iterations = 8000`` meta-steps and most of its 33 pretrainings
-were still improving there (``leaderboards/mini/maml_curves.md``). This compares a rerun of one
+Protocol 2's first grid capped MAML at ``meta_iterations = 8000`` meta-steps and most of its 33
+pretrainings were still improving there; the eight checks this tool made (``leaderboards/mini/maml_cap16000.json``,
+2026-12-24, against that grid's cells) led to the grid's rerun with a cap of 20000, the default since, where
+the plateau rule stopped all 33. It still serves any cap against the committed grid. This compares a rerun of one
 (env, fold, seed) with a higher cap, so that the plateau rule (``Plateau`` in ``fsbench_methods.maml``)
 decides, against the committed grid:
 

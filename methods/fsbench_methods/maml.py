@@ -489,17 +489,20 @@ class MAML(PolicyMethod):
         meta-validation loss, never on evaluation queries.
         """
 
-        meta_iterations: int = ranged(8000, ge=0)
+        meta_iterations: int = ranged(20000, ge=0)
         """The most outer (meta-optimiser) steps; the plateau rule stops earlier when the validation
         loss stops improving. The paper gives none. The old fixed 300 were far from converged (issue
-        #12: 1-shot Hopper query loss 0.057 -> 0.047 at 3000), and so was protocol 1's cap of 2000: in
-        all 33 runs of its reference grid the validation loss still fell 9-20 % over the last 500
-        steps (``leaderboards/mini/maml_curves.md`` of fsbench-methods 0.1.0), so the cap, not the
-        plateau rule, ended every run. Protocol 2 (0.2.0) quadruples it; the plateau rule still stops
-        earlier where the curve flattens, and the committed curves show where each run stopped. 8000
-        steps cost 8000 x 83-225 ms = 11-30 CPU-minutes per (env, fold, seed) on one core
-        (``benchmarks/bench_maml.py``, by machine), the largest part of the reference grid.
-        ``meta_iterations=2000`` is protocol 1's cap."""
+        #12: 1-shot Hopper query loss 0.057 -> 0.047 at 3000), and so were protocol 1's cap of 2000
+        (all 33 runs of its grid still fell 9-20 % over the last 500 steps, fsbench-methods 0.1.0) and
+        protocol 2's first cap of 8000 (32 of 33 ran to it, most still falling). 20000 is a cap the
+        plateau rule beats: in the reference grid's rerun (2026-12-25, README "Meta-Learning's
+        convergence") all 33 pretrainings stopped on the plateau, at 7500-18,100 steps, and the
+        committed curves (``leaderboards/mini/maml_curves.md``) show where each stopped. A meta-step
+        costs 83-225 ms on one core (``benchmarks/bench_maml.py``, by machine), so a pretraining that
+        ran to the cap would take 28-75 CPU-minutes; Meta-Learning is the largest part of the grid.
+        ``meta_iterations=8000`` is protocol 2's first grid's cap, 2000 protocol 1's. The default
+        changed from 8000 without a version bump: the value is part of the config hash, so a cell
+        run with either cap names it."""
         meta_batch_size: int = ranged(100, ge=1)
         """Tasks per meta-batch (paper: 100)."""
         inner_lr: float = ranged(0.01, gt=0)
