@@ -39,7 +39,7 @@ SIDECAR = "checkpoint.json"
 """The file in ``cache_dir`` that names the current checkpoint's tensors and holds its JSON document."""
 
 MAX_SIDECAR_BYTES = 64 << 20
-"""Larger sidecars are refused unread (Meta-Learning's, with a 20000-step curve, is ~0.6 MB)."""
+"""Larger sidecars are refused unread (Meta-Learning's, with a 20000-step curve, is ~0.45 MB)."""
 
 _PAYLOAD = re.compile(r"^checkpoint-[0-9a-f]{16}\.safetensors$")
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from importlib.metadata import entry_points
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -18,6 +19,8 @@ import torch
 import fsbench  # noqa: F401  (registers the fsbench/* envs)
 from fsbench.method import Method, PretrainContext, Support, TrainingTask, method_config
 from fsbench.policy import PolicyNetwork
+from fsbench.registry import instantiate
+from fsbench.report import load_results
 from fsbench.rollouts import rollout
 from fsbench.training import BCConfig
 from fsbench.trajectories import Trajectories
@@ -427,15 +430,10 @@ def test_the_reference_grid_ran_every_method_at_its_default_config():
     ``fsbench run --method NAME`` with no ``--method-config`` runs the configuration the leaderboard shows
     (Meta-Learning's rerun used ``meta_iterations=20000`` as an override before it became the default:
     the same hash). A default changed without rerunning its method's cells fails here."""
-    import json
-    from pathlib import Path
-
-    from fsbench.registry import instantiate
-
-    grid = json.loads((Path(__file__).resolve().parents[1] / "leaderboards" / "mini" / "cells.json").read_text())
-    hashes: dict[str, set[str]] = {}
-    for cell in grid["cells"]:
-        hashes.setdefault(cell["method"], set()).add(cell["config_hash"])
+    cells, _, _ = load_results(Path(__file__).resolve().parents[1] / "leaderboards" / "mini" / "cells.json")
+    hashes: dict[str, set[str | None]] = {}
+    for cell in cells:
+        hashes.setdefault(cell.key.method, set()).add(cell.config_hash)
     assert set(hashes) == {"finetune", "headft", "maml", "multitask", "scratch", "mean", "linear"}
     for name, found in sorted(hashes.items()):
         assert found == {instantiate(name, {})[2]}, name
